@@ -1,0 +1,30 @@
+"""jaxdriver: the Nash & Cole driver steering model with human sensory dynamics in JAX."""
+
+import jax
+
+# The model is ill-conditioned in float32 (Riccati solves at n ~ 200): float64 always.
+jax.config.update("jax_enable_x64", True)
+
+from jaxdriver.experiment import (  # noqa: E402
+    PARAM_NAMES,
+    SEARCH_BOUNDS,
+    TABLE5,
+    TRIALS,
+    VEHICLES,
+    DriverParams,
+    TrialSpec,
+    Vehicle,
+)
+from jaxdriver.metrics import vaf  # noqa: E402
+
+__all__ = [
+    "PARAM_NAMES",
+    "SEARCH_BOUNDS",
+    "TABLE5",
+    "TRIALS",
+    "VEHICLES",
+    "DriverParams",
+    "TrialSpec",
+    "Vehicle",
+    "vaf",
+]
