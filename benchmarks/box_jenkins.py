@@ -1,0 +1,170 @@
+"""Benchmark: order-5 MISO Box-Jenkins fits with delay search (MODEL.md §10, paper §4.1).
+
+Synthetic trials resembling the experiment: 120 s at 100 Hz, forcing inputs from the
+filters of MODEL.md §4 (ZOH, driven by white noise), the steering angle from a random
+stable order-5 MISO BJ system with delays (a continuous 5-pole, 4-zero response per
+input, ZOH-discretised, then delayed) plus order-5 coloured noise. Each fit is
+`fit_trial`: cost on the 75 s identification window, delays searched over 0-39 samples.
+
+    python benchmarks/box_jenkins.py           # one 3-input fit + the 14-trial set
+    python benchmarks/box_jenkins.py --quick   # one 3-input fit + 3 trials
+
+Writes benchmarks/results/box_jenkins.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import signal
+
+import jaxdriver  # noqa: F401  (float64)
+from jaxdriver.boxjenkins import FORCING_INPUTS, fit_trial
+
+TS = 0.01
+DURATION = 120.0
+U_FAST = 40.0  # m/s, the fast vehicle: scales H_fw (MODEL.md §4)
+# Inputs per trial A1-A14 (Table 2: the number of non-zero forcing amplitudes).
+INPUTS_PER_TRIAL = [1, 1, 1, 1, 2, 3, 3, 1, 1, 1, 1, 2, 3, 3]
+NOISE_FRACTION = 0.15  # share of the steering variance that is noise (VAF ~ 85%)
+DELAY_RANGE = range(0, 40)
+RESULTS = Path(__file__).parent / "results" / "box_jenkins.json"
+
+
+def _zoh_strictly_proper(num, den):
+    """ZOH of a strictly proper response: B multiplies q^-1.. (its q^0 term is zero)."""
+    bd, ad, _ = signal.cont2discrete((num, den), TS, method="zoh")
+    bd = np.ravel(bd)
+    assert abs(bd[0]) <= 1e-9 * np.max(np.abs(bd)), "the response must be strictly proper"
+    return bd[1:], ad
+
+
+def forcing_filters() -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """H_ft, H_fv, H_fw of MODEL.md §4, ZOH at TS (their numerators keep leading zeros)."""
+    hp = np.polymul([1, 0], [1, 0]), np.polymul([1, 0.1], [1, 0.1])  # (s/(s+0.1))^2
+    lp2 = [4.0], np.polymul([1, 2], [1, 2])  # (2/(s+2))^2
+    lp3 = [9.0], np.polymul([1, 3], [1, 3])  # (3/(s+3))^2
+    ft = np.polymul(hp[0], lp2[0]), np.polymul(hp[1], lp2[1])
+    fv = np.polymul(np.polymul(lp3[0], [1, 0]), ft[0]), np.polymul(lp3[1], ft[1])
+    fw = np.polymul(np.polymul(lp3[0], [1 / U_FAST, 0, 0]), ft[0]), np.polymul(lp3[1], ft[1])
+    out = {}
+    for name, (num, den) in zip(FORCING_INPUTS, (ft, fv, fw), strict=True):
+        bd, ad, _ = signal.cont2discrete((num, den), TS, method="zoh")
+        out[name] = (np.ravel(bd), ad)
+    return out
+
+
+def random_response(rng) -> tuple[np.ndarray, np.ndarray]:
+    """A random stable 5-pole, 4-zero continuous response, ZOH: B (5 coeffs), F (monic, 5)."""
+    poles = [-rng.uniform(0.5, 5.0)]
+    for _ in range(2):
+        wn, zeta = rng.uniform(1.0, 15.0), rng.uniform(0.3, 0.9)
+        poles += [complex(-zeta * wn, wn * np.sqrt(1 - zeta**2))]
+        poles += [poles[-1].conjugate()]
+    zeros = -rng.uniform(0.5, 20.0, size=4) * rng.choice([1.0, 1.0, 1.0, -1.0], size=4)
+    den = np.real(np.poly(poles))
+    num = np.real(np.poly(zeros))
+    num = num * den[-1] / num[-1]  # unit static gain
+    b, f = _zoh_strictly_proper(num, den)
+    return b, f
+
+
+def synthetic_trial(rng, n_inputs: int):
+    """One synthetic trial: (t, delta, forcing, truth) with truth = (B, F, nk, C, D)."""
+    n = int(round(DURATION / TS))
+    t = np.arange(n) * TS
+    filters = forcing_filters()
+    active = list(rng.choice(len(FORCING_INPUTS), size=n_inputs, replace=False))
+    forcing = {}
+    for j, name in enumerate(FORCING_INPUTS):
+        if j in active:
+            b, a = filters[name]
+            forcing[name] = signal.lfilter(b, a, rng.standard_normal(n))
+        else:
+            forcing[name] = np.zeros(n)  # as in a trial whose amplitude is zero
+    det = np.zeros(n)
+    B, F, nk = [], [], []
+    for name in FORCING_INPUTS:
+        if not np.any(forcing[name]):
+            continue
+        b, f = random_response(rng)
+        k = int(rng.integers(8, 25)) + 1  # driver delay 0.08-0.25 s, +1 from the ZOH
+        contrib = signal.lfilter(np.r_[np.zeros(k), b], f, forcing[name])
+        gain = 1.0 / np.std(contrib)  # comparable contributions of each input
+        B.append(b * gain)
+        F.append(f)
+        nk.append(k)
+        det += gain * contrib
+    # Coloured noise like a driver's remnant in closed loop: a low-frequency wander (three
+    # poles at 0.3-3 rad/s, three zeros at 1-20 rad/s) through neuromuscular-like
+    # dynamics (a pair at 8-12 rad/s), matched-z at TS; two more C roots near the origin.
+    low_poles = rng.uniform(0.3, 3.0, size=3)
+    zeros = rng.uniform(1.0, 20.0, size=3)
+    w_nm, z_nm = rng.uniform(8.0, 12.0), rng.uniform(0.4, 0.7)
+    nm_pair = np.exp(TS * w_nm * complex(-z_nm, np.sqrt(1 - z_nm**2)))
+    D = np.real(np.poly([*np.exp(-TS * low_poles), nm_pair, np.conj(nm_pair)]))
+    C = np.real(np.poly([*np.exp(-TS * zeros), *rng.uniform(-0.5, 0.5, size=2)]))
+    noise = signal.lfilter(C, D, rng.standard_normal(n))
+    noise *= np.sqrt(NOISE_FRACTION / (1 - NOISE_FRACTION)) * np.std(det) / np.std(noise)
+    return t, det + noise, forcing, (B, F, nk, C, D)
+
+
+def time_trial(t, delta, forcing):
+    t0 = time.perf_counter()
+    _, summary = fit_trial(t, delta, forcing, order=5, nk_range=DELAY_RANGE)
+    return time.perf_counter() - t0, summary
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="3 trials instead of 14")
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(20200401)
+
+    t, delta, forcing, truth = synthetic_trial(rng, 3)
+    single_s, single = time_trial(t, delta, forcing)
+
+    per_trial = INPUTS_PER_TRIAL[4:7] if args.quick else INPUTS_PER_TRIAL
+    rows = []
+    t_all = time.perf_counter()
+    for idx, n_inputs in enumerate(per_trial):
+        t, delta, forcing, truth = synthetic_trial(rng, n_inputs)
+        seconds, summary = time_trial(t, delta, forcing)
+        rows.append(
+            {"trial": idx + 1, "n_inputs": n_inputs, "seconds": seconds, "true_nk": truth[2]}
+            | summary
+        )
+    total_s = time.perf_counter() - t_all
+
+    print(f"single 3-input fit (75 s window, delays 0-39): {single_s:.2f} s, nk={single['nk']}")
+    print(f"{'trial':>5} {'inputs':>6} {'s':>6} {'nk':>14} {'true nk':>14} {'VAF id':>7} {'VAF val':>7}")
+    for r in rows:
+        print(
+            f"{r['trial']:>5} {r['n_inputs']:>6} {r['seconds']:6.2f} {str(r['nk']):>14} "
+            f"{str(r['true_nk']):>14} {r['vaf_id']:7.2f} {r['vaf_val']:7.2f}"
+        )
+    print(f"{len(rows)} trials: {total_s:.2f} s")
+
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "benchmark": "box_jenkins",
+        "quick": args.quick,
+        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+        "settings": {"ts": TS, "duration_s": DURATION, "order": 5, "nk_range": [0, 39]},
+        "single_fit_3_inputs_s": single_s,
+        "single_fit_summary": single,
+        "trials_total_s": total_s,
+        "trials": rows,
+    }
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

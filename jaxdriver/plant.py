@@ -1,0 +1,354 @@
+"""Plant assembly (MODEL.md §§2-7, §9): the world the driver steers and the driver's
+internal model, as pure functions of the parameters with fixed array shapes.
+
+State ordering of the continuous plant (26 states):
+
+    0 v, 1 w, 2 y, 3 psi, 4 delta, 5 delta', 6-7 canals, 8-9 otoliths,   (world, 10)
+    10-15 lateral filter x_fv, 16-21 yaw filter x_fw, 22-25 target filter x_ft.
+
+The driver's internal model is written at the *base time* ``b = k - D``, ``D = min of
+the integer parts of the two delays`` (filter-then-predict): the optimal estimate of
+the present is the Kalman estimate at ``k - D`` propagated ``D`` steps with the known
+commands, because the process noise after ``k - D`` is independent of every
+measurement so far. Only the relative delay between the visual and vestibular
+channels then needs delay-line states. Its state is
+
+    [26 plant | 4 lag-1 copies of (y, psi, a_ve, w_ve) | 2 x n_long longer lags of the
+     more-delayed channel pair | n_reg target register]
+
+Register entry ``j`` of the state at time ``t`` holds ``ft~(t - a - 1 + j)``, ``a =
+i_v - D`` the visual channel's lag behind base time; its newest entry is fed by the
+target filter. Unmeasured register entries
+and unused lag slots leave the steering unchanged (MODEL.md §7), which is what keeps
+the shapes fixed across a population.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdriver.experiment import (
+    NO_PREVIEW_T_P,
+    SEARCH_BOUNDS,
+    T_REF,
+    DriverParams,
+    TrialSpec,
+)
+from jaxdriver.forcing import LATERAL_FILTER, TARGET_FILTER, yaw_filter, zoh
+
+# Vestibular dynamics (eqs. 6-7).
+SCC_GAIN, SCC_T1, SCC_T2 = 458.4, 80.0, 5.73
+OTO_GAIN, OTO_TZ, OTO_T1, OTO_T2 = 0.4, 10.0, 5.0, 0.016
+
+# Continuous-state indices.
+V, W, Y, PSI, DELTA, DDELTA = range(6)
+SCC = slice(6, 8)
+OTO = slice(8, 10)
+N_WORLD = 10
+FV = slice(10, 16)
+FW = slice(16, 22)
+FT = slice(22, 26)
+N_PLANT = 26
+# Sensed signals, in the order of the lag-1 block.
+SIG_Y, SIG_PSI, SIG_A, SIG_W = range(4)
+# States that the LQR acts through: the canals and otoliths affect neither the
+# vehicle nor the cost, so their gains are zero.
+LQR_PLANT_STATES = np.r_[0:6, 10:26]
+
+_FRAC_EPS = 1e-9  # tolerance for reading T/Ts as an integer when sizing arrays
+
+
+def split_delay(d):
+    """``d = i + f`` samples, ``0 <= f < 1`` (MODEL.md §9)."""
+    i = jnp.floor(d)
+    return i.astype(jnp.int32), d - i
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Static array sizes of one trial kind: sized from parameter bounds, never values.
+
+    n_long: slots of the longer relative-delay lag line (lags 2 .. n_long + 1).
+    n_prev: preview-point slots (full points plus the fractional one).
+    n_reg: target-register length (0 for a trial without target).
+    d_max: largest base delay D.
+    """
+
+    n_long: int
+    n_prev: int
+    n_reg: int
+    d_max: int
+
+    @property
+    def n_state(self) -> int:
+        return N_PLANT + 4 + 2 * self.n_long + self.n_reg
+
+    @property
+    def n_meas(self) -> int:
+        return self.n_prev + 2
+
+    @classmethod
+    def for_trial(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> "Sizes":
+        """Sizes that hold every parameter set inside ``bounds`` for this trial."""
+        b = dict(SEARCH_BOUNDS if bounds is None else bounds)
+
+        def steps(x):
+            return math.floor(x / Ts + _FRAC_EPS)
+
+        lo = min(b["tau_vi"][0], b["tau_ve"][0])
+        hi = max(b["tau_vi"][1], b["tau_ve"][1])
+        i_lo, i_hi = steps(lo), steps(hi) + 1  # +1: rounding of d/Ts in float
+        n_long = max(i_hi - i_lo, 0)
+        d_max = steps(min(b["tau_vi"][1], b["tau_ve"][1])) + 1
+        t_p = b["T_p"][1] if spec.uses_preview else NO_PREVIEW_T_P
+        n_prev = steps(t_p) + 3  # full points 0..N_p, the fractional point, rounding slack
+        # The register holds every measured point and ft~(k) for the LQR (entry a + 1).
+        n_reg = max(n_prev + 1, n_long + 2) if spec.has_target else 0
+        return cls(n_long=n_long, n_prev=n_prev, n_reg=n_reg, d_max=d_max)
+
+    def cover(self, other: "Sizes") -> "Sizes":
+        return Sizes(*(max(a, b) for a, b in zip(dataclasses.astuple(self),
+                                                  dataclasses.astuple(other))))
+
+
+class Conditions(NamedTuple):
+    """A trial's numbers as arrays (vehicle of Table 1, amplitudes of Table 2), so that
+    trials of one kind can be stacked and vmapped."""
+
+    m: jnp.ndarray
+    l_f: jnp.ndarray
+    l_r: jnp.ndarray
+    C_f: jnp.ndarray
+    C_r: jnp.ndarray
+    I: jnp.ndarray  # noqa: E741
+    G: jnp.ndarray
+    U: jnp.ndarray
+    W_t: jnp.ndarray
+    W_v: jnp.ndarray
+    W_w: jnp.ndarray
+
+    @classmethod
+    def of(cls, spec: TrialSpec) -> "Conditions":
+        v = dataclasses.asdict(spec.vehicle)
+        v.update(W_t=spec.W_t, W_v=spec.W_v, W_w=spec.W_w)
+        return cls(**{k: jnp.asarray(float(x)) for k, x in v.items()})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialKind:
+    """The static structure of a trial: array sizes and whether T_p, T_t apply."""
+
+    sizes: Sizes
+    uses_preview: bool
+    has_target: bool
+
+    @classmethod
+    def of(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> "TrialKind":
+        return cls(Sizes.for_trial(spec, Ts, bounds), spec.uses_preview, spec.has_target)
+
+
+class World(NamedTuple):
+    """Discrete world: vehicle, neuromuscular, canals, otoliths (MODEL.md §8).
+
+    Inputs ``[u, f_v, f_v', f_w]`` held over a sample; outputs ``[y, psi, a_ve, w_ve,
+    delta]`` as ``C x + D f``.
+    """
+
+    A: jnp.ndarray  # (10, 10)
+    B: jnp.ndarray  # (10, 4)
+    C: jnp.ndarray  # (5, 10)
+    D: jnp.ndarray  # (5, 4)
+
+
+def _world_continuous(veh, w_nm, z_nm):
+    """Continuous world: ``x' = A x + B [u, f_v, f_v', f_w]``, outputs ``C x + D f``."""
+    m, a, b, Cf, Cr, Iz, G, U = (veh.m, veh.l_f, veh.l_r, veh.C_f, veh.C_r, veh.I, veh.G,
+                                 veh.U)
+    a11 = -(Cf + Cr) / (m * U)
+    a12 = (b * Cr - a * Cf) / (m * U) - U
+    a21 = (b * Cr - a * Cf) / (Iz * U)
+    a22 = -(a**2 * Cf + b**2 * Cr) / (Iz * U)
+    b1 = Cf / (m * G)
+    b2 = a * Cf / (Iz * G)
+    # Canals: H = g s^2 / (s^2 + c1 s + c0) = g (1 - (c1 s + c0)/(s^2 + c1 s + c0)).
+    g_s = SCC_GAIN / (SCC_T1 * SCC_T2)
+    c1 = (SCC_T1 + SCC_T2) / (SCC_T1 * SCC_T2)
+    c0 = 1.0 / (SCC_T1 * SCC_T2)
+    # Otoliths: H = (n1 s + n0) / (s^2 + o1 s + o0).
+    o1 = (OTO_T1 + OTO_T2) / (OTO_T1 * OTO_T2)
+    o0 = 1.0 / (OTO_T1 * OTO_T2)
+    n1 = OTO_GAIN * OTO_TZ / (OTO_T1 * OTO_T2)
+    n0 = OTO_GAIN / (OTO_T1 * OTO_T2)
+
+    A = jnp.zeros((N_WORLD, N_WORLD))
+    B = jnp.zeros((N_WORLD, 4))
+    A = A.at[V, V].set(a11).at[V, W].set(a12).at[V, DELTA].set(b1)
+    A = A.at[W, V].set(a21).at[W, W].set(a22).at[W, DELTA].set(b2)
+    A = A.at[Y, V].set(1.0).at[Y, PSI].set(U)
+    B = B.at[Y, 1].set(1.0)  # + f_v
+    A = A.at[PSI, W].set(1.0)
+    B = B.at[PSI, 3].set(1.0)  # + f_w
+    A = A.at[DELTA, DDELTA].set(1.0)
+    A = A.at[DDELTA, DELTA].set(-(w_nm**2)).at[DDELTA, DDELTA].set(-2 * z_nm * w_nm)
+    B = B.at[DDELTA, 0].set(w_nm**2)
+    # Canals driven by the total yaw rate r = w + f_w.
+    A = A.at[6, 7].set(1.0).at[7, 6].set(-c0).at[7, 7].set(-c1).at[7, W].set(1.0)
+    B = B.at[7, 3].set(1.0)
+    # Otoliths driven by a_y = v' + f_v' + U (w + f_w).
+    A = A.at[8, 9].set(1.0).at[9, 8].set(-o0).at[9, 9].set(-o1)
+    A = A.at[9, V].add(a11).at[9, W].add(a12 + U).at[9, DELTA].add(b1)
+    B = B.at[9, 2].set(1.0).at[9, 3].set(U)
+
+    C = jnp.zeros((5, N_WORLD))
+    D = jnp.zeros((5, 4))
+    C = C.at[0, Y].set(1.0).at[1, PSI].set(1.0)
+    C = C.at[2, 8].set(n0).at[2, 9].set(n1)
+    C = C.at[3, 6].set(-g_s * c0).at[3, 7].set(-g_s * c1).at[3, W].set(g_s)
+    D = D.at[3, 3].set(g_s)  # canal feedthrough of f_w
+    C = C.at[4, DELTA].set(1.0)
+    return A, B, C, D
+
+
+def world_model(veh, w_nm, z_nm, Ts: float) -> World:
+    A, B, C, D = _world_continuous(veh, w_nm, z_nm)
+    Ad, Bd = zoh(A, B, Ts)
+    return World(Ad, Bd, C, D)
+
+
+def internal_plant(veh, w_nm, z_nm, Ts: float):
+    """The driver's internal plant (§7): world plus the three forcing filters, ZOH at
+    Ts with inputs ``[u, w_v, w_w, w_t]``. Returns ``(Ad, Bd, C_out)``, C_out the rows
+    of ``[y, psi, a_ve, w_ve]`` over the 26 states."""
+    Aw, Bw, Cw, Dw = _world_continuous(veh, w_nm, z_nm)
+    fv, fw, ft = LATERAL_FILTER, yaw_filter(veh.U), TARGET_FILTER
+    # World inputs f_v, f_v', f_w become filter outputs.
+    F = jnp.zeros((3, N_PLANT - N_WORLD))
+    F = F.at[0, 0:6].set(fv.C).at[1, 0:6].set(fv.C @ fv.A).at[2, 6:12].set(fw.C)
+    A = jnp.zeros((N_PLANT, N_PLANT))
+    A = A.at[:N_WORLD, :N_WORLD].set(Aw).at[:N_WORLD, N_WORLD:].set(Bw[:, 1:] @ F)
+    A = A.at[FV, FV].set(fv.A).at[FW, FW].set(fw.A).at[FT, FT].set(ft.A)
+    B = jnp.zeros((N_PLANT, 4))
+    B = B.at[:N_WORLD, 0].set(Bw[:, 0])
+    B = B.at[FV, 1].set(fv.B).at[FW, 2].set(fw.B).at[FT, 3].set(ft.B)
+    C = jnp.zeros((4, N_PLANT))
+    C = C.at[:, :N_WORLD].set(Cw[:4]).at[:, N_WORLD:].set(Dw[:4, 1:] @ F)
+    Ad, Bd = zoh(A, B, Ts)
+    return Ad, Bd, C
+
+
+class DriverModel(NamedTuple):
+    """The driver's internal model at base time, and what the simulation needs."""
+
+    Phi: jnp.ndarray  # (n, n)
+    Gam: jnp.ndarray  # (n, 4) ZOH columns of [u, w_v, w_w, w_t]
+    Qn: jnp.ndarray  # (4, 4) per-sample process-noise covariance
+    H: jnp.ndarray  # (m, n) measurement rows
+    precision: jnp.ndarray  # (m,) inverse measurement variances (0: no measurement)
+    e0: jnp.ndarray  # (n,) LQR tracking error row e_0 = ft~(k) - y(k), real-time layout
+    D: jnp.ndarray  # int: base delay
+    i_v: jnp.ndarray  # int, integer visual delay
+    f_v: jnp.ndarray  # fractional visual delay
+    i_e: jnp.ndarray
+    f_e: jnp.ndarray
+    n_points: jnp.ndarray  # float (m - 2,): preview index n of each visual row
+
+
+def effective_preview(uses_preview: bool, p: DriverParams):
+    """``(T_p, T_t)`` a trial uses: the identified ones only with preview and a target
+    (MODEL.md §5)."""
+    if uses_preview:
+        return p.T_p, p.T_t
+    return jnp.asarray(NO_PREVIEW_T_P), jnp.asarray(0.0)
+
+
+def driver_model(p: DriverParams, cond: "Conditions", kind: "TrialKind", Ts: float
+                 ) -> DriverModel:
+    """The driver's internal model (§7, §9) of one trial at base time."""
+    sizes = kind.sizes
+    veh = cond
+    Ad, Bd, Cout = internal_plant(veh, p.w_nm, p.z_nm, Ts)
+    T_p, _ = effective_preview(kind.uses_preview, p)
+    i_v, f_v = split_delay(p.tau_vi / Ts)
+    i_e, f_e = split_delay(p.tau_ve / Ts)
+    D = jnp.minimum(i_v, i_e)
+    a, c = i_v - D, i_e - D  # relative lags of the two channels at base time
+    vis_long = a > 0  # which pair rides the longer lag line
+
+    nl, nr = sizes.n_long, sizes.n_reg
+    n = sizes.n_state
+    LAG1 = N_PLANT
+    LONG = LAG1 + 4  # two blocks of nl: pair member 0, pair member 1
+    REG = LONG + 2 * nl
+
+    def unit(i):
+        return jnp.zeros(n).at[i].set(1.0)
+
+    out_rows = jnp.zeros((4, n)).at[:, :N_PLANT].set(Cout)
+
+    def lag_row(sig: int, lag):
+        """Row giving sensed signal ``sig`` at ``lag`` base steps ago."""
+        is_long_pair = vis_long if sig in (SIG_Y, SIG_PSI) else ~vis_long
+        slot = LONG + (sig % 2) * nl + jnp.clip(lag - 2, 0, max(nl - 1, 0))
+        long_row = unit(slot) * is_long_pair if nl > 0 else jnp.zeros(n)
+        return jnp.where(lag == 0, out_rows[sig], jnp.where(lag == 1, unit(LAG1 + sig), long_row))
+
+    Phi = jnp.zeros((n, n)).at[:N_PLANT, :N_PLANT].set(Ad)
+    Phi = Phi.at[LAG1 : LAG1 + 4].set(out_rows)
+    if nl > 0:
+        for member in range(2):
+            vis_sig, vest_sig = (SIG_Y, SIG_A) if member == 0 else (SIG_PSI, SIG_W)
+            first = LONG + member * nl
+            Phi = Phi.at[first, LAG1 + vis_sig].set(vis_long.astype(float))
+            Phi = Phi.at[first, LAG1 + vest_sig].set((~vis_long).astype(float))
+            idx = np.arange(1, nl)
+            Phi = Phi.at[first + idx, first + idx - 1].set(1.0)
+    if nr > 0:
+        idx = np.arange(nr - 1)
+        Phi = Phi.at[REG + idx, REG + idx + 1].set(1.0)
+        Phi = Phi.at[REG + nr - 1, FT].set(TARGET_FILTER.C)
+    Gam = jnp.zeros((n, 4)).at[:N_PLANT].set(Bd)
+
+    # Visual rows: z_n = (1 - f_v) e_n(k - i_v) + f_v e_n(k - i_v - 1),
+    # e_n(j) = ft~(j + n) - y(j) - n U Ts psi(j).
+    npts = np.arange(sizes.n_prev, dtype=float)
+    dist = veh.U * Ts * npts[:, None]
+    vis0 = -lag_row(SIG_Y, a)[None, :] - dist * lag_row(SIG_PSI, a)[None, :]
+    vis1 = -lag_row(SIG_Y, a + 1)[None, :] - dist * lag_row(SIG_PSI, a + 1)[None, :]
+    if nr > 0:
+        reg = jnp.zeros((sizes.n_prev, n))
+        reg0 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev) + 1].set(1.0)
+        reg1 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev)].set(1.0)
+        vis0, vis1 = vis0 + reg0, vis1 + reg1
+    vis = (1 - f_v) * vis0 + f_v * vis1
+    vest = jnp.stack([
+        (1 - f_e) * lag_row(sig, c) + f_e * lag_row(sig, c + 1) for sig in (SIG_A, SIG_W)
+    ])
+    H = jnp.concatenate([vis, vest])
+
+    # Precisions (§9): full points up to N_p, the point N_p + 1 scaled by the fraction.
+    scale = Ts / T_REF
+    n_p, f_p = split_delay(T_p / Ts)
+    weight = jnp.where(npts <= n_p, 1.0, jnp.where(npts == n_p + 1, f_p, 0.0))
+    precision = jnp.concatenate([
+        weight * scale / p.V_p**2,
+        jnp.stack([scale / p.V_a**2, scale / p.V_w**2]),
+    ])
+    Qn = jnp.diag(jnp.stack([p.W**2, cond.W_v**2, cond.W_w**2, cond.W_t**2])) / scale
+
+    e0 = -unit(Y)
+    if nr > 0:
+        e0 = e0 + unit(REG + a + 1)  # entry j holds ft~(t - a - 1 + j) at the state's time t
+    return DriverModel(Phi, Gam, Qn, H, precision, e0, D, i_v, f_v, i_e, f_e,
+                       jnp.asarray(npts))
+
+
+def lqr_states(sizes: Sizes) -> np.ndarray:
+    """Indices of the states the LQR acts through (vehicle, neuromuscular, forcing
+    filters, register); the sensors and lag lines are downstream of the cost."""
+    reg0 = N_PLANT + 4 + 2 * sizes.n_long
+    return np.concatenate([LQR_PLANT_STATES, reg0 + np.arange(sizes.n_reg)])

@@ -1,0 +1,154 @@
+"""Discrete algebraic Riccati equations by structure-preserving doubling (SDA).
+
+One equation form serves both the LQR and the Kalman filter:
+
+    X = A' X (I + G X)^-1 A + H,      G = G' >= 0,  H = H' >= 0.
+
+- LQR (eq. 2): ``A = Phi``, ``G = B R^-1 B'``, ``H = Q``; ``X`` is the cost matrix.
+- Kalman filter (eqs. 3-4), dual: ``A = Phi'``, ``G = C' R^-1 C`` (information form,
+  so a measurement of zero precision costs nothing), ``H = Gamma Q Gamma'``;
+  ``X`` is the one-step prediction covariance.
+
+The solve is jit/vmap-able; gradients come from the implicit function theorem (one
+Stein equation solved by Smith doubling), never from unrolling the iteration. A solve
+that fails returns ``ok = False`` and a finite ``X`` so that one bad member does not
+poison a vmapped batch.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
+SDA_RTOL = 1e-14
+RESIDUAL_RTOL = 1e-8
+SMITH_ITERS = 48  # Stein solve: rho(Ac)^(2^k) -> 0
+
+
+class RiccatiSolution(NamedTuple):
+    X: jnp.ndarray
+    ok: jnp.ndarray  # bool: converged, finite, small residual
+
+
+def riccati_map(X, A, G, H):
+    """One application of the Riccati operator ``A' X (I + G X)^-1 A + H``."""
+    n = X.shape[0]
+    return A.T @ X @ jnp.linalg.solve(jnp.eye(n) + G @ X, A) + H
+
+
+def _sda(A, G, H):
+    n = A.shape[0]
+    eye = jnp.eye(n)
+
+    def cond(state):
+        k, _, _, _, delta = state
+        return (k < SDA_MAX_ITERS) & (delta > SDA_RTOL)
+
+    def body(state):
+        k, Ak, Gk, Hk, _ = state
+        W = eye + Gk @ Hk
+        lu = jax.scipy.linalg.lu_factor(W)
+        WA = jax.scipy.linalg.lu_solve(lu, Ak)  # W^-1 A_k
+        WG = jax.scipy.linalg.lu_solve(lu, Gk)  # W^-1 G_k
+        A1 = Ak @ WA
+        G1 = Gk + Ak @ WG @ Ak.T
+        H1 = Hk + Ak.T @ Hk @ WA
+        G1 = 0.5 * (G1 + G1.T)
+        H1 = 0.5 * (H1 + H1.T)
+        delta = jnp.linalg.norm(H1 - Hk) / jnp.maximum(jnp.linalg.norm(H1), 1e-300)
+        return k + 1, A1, G1, H1, delta
+
+    init = (0, A, G, H, jnp.asarray(jnp.inf, A.dtype))
+    _, _, _, X, _ = jax.lax.while_loop(cond, body, init)
+    return X
+
+
+def _check(X, A, G, H):
+    res = jnp.linalg.norm(riccati_map(X, A, G, H) - X)
+    ok = jnp.all(jnp.isfinite(X)) & (res <= RESIDUAL_RTOL * jnp.maximum(jnp.linalg.norm(X), 1.0))
+    return ok
+
+
+def _solve_impl(A, G, H):
+    X = _sda(A, G, H)
+    ok = _check(X, A, G, H)
+    return RiccatiSolution(jnp.where(ok, X, jnp.zeros_like(X)), ok)
+
+
+_solve = jax.custom_vjp(_solve_impl)
+
+
+def _solve_fwd(A, G, H):
+    sol = _solve_impl(A, G, H)
+    return sol, (sol.X, sol.ok, A, G, H)
+
+
+def closed_loop(X, A, G):
+    """``Ac = (I + G X)^-1 A``: the derivative of the Riccati map at X is ``Ac' dX Ac``."""
+    n = X.shape[0]
+    return jnp.linalg.solve(jnp.eye(n) + G @ X, A)
+
+
+def solve_stein(Ac, Q):
+    """Solve ``L = Ac L Ac' + Q`` by Smith doubling (requires rho(Ac) < 1)."""
+
+    def body(_, state):
+        Ak, L = state
+        return Ak @ Ak, L + Ak @ L @ Ak.T
+
+    _, L = jax.lax.fori_loop(0, SMITH_ITERS, body, (Ac, Q))
+    return L
+
+
+def _solve_bwd(res, cot):
+    X, ok, A, G, H = res
+    Xbar = cot.X
+    Xbar = 0.5 * (Xbar + Xbar.T)
+    Ac = closed_loop(X, A, G)
+    # Fixed point X = F(X, theta): dX = Ac' dX Ac + dF/dtheta; adjoint Stein equation.
+    Lam = solve_stein(Ac, Xbar)
+    _, vjp = jax.vjp(lambda a, g, h: riccati_map(X, a, g, h), A, G, H)
+    gA, gG, gH = vjp(Lam)
+    zero = jnp.zeros_like
+    keep = lambda g: jnp.where(ok & jnp.all(jnp.isfinite(g)), g, zero(g))  # noqa: E731
+    return keep(gA), keep(gG), keep(gH)
+
+
+_solve.defvjp(_solve_fwd, _solve_bwd)
+
+
+def solve_dare(A, G, H) -> RiccatiSolution:
+    """Stabilising solution of ``X = A' X (I + G X)^-1 A + H`` (SDA, implicit adjoint).
+
+    Args:
+      A: (n, n). G, H: (n, n) symmetric positive semi-definite.
+    Returns:
+      ``RiccatiSolution(X, ok)``; where ``ok`` is False, ``X`` is zero (finite).
+    """
+    return _solve(A, G, H)
+
+
+def lqr_gain(Phi, B, Q, R) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """LQR gain ``K = (R + B'XB)^-1 B'XA`` of ``min sum x'Qx + u'Ru``, ``u = -K x``."""
+    sol = solve_dare(Phi, B @ jnp.linalg.solve(R, B.T), Q)
+    X = sol.X
+    K = jnp.linalg.solve(R + B.T @ X @ B, B.T @ X @ Phi)
+    return K, sol.ok
+
+
+def kalman_gain(Phi, Gam, Qn, C, precision) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Steady-state current-estimator Kalman gain in information form.
+
+    ``M = P C' (C P C' + R)^-1 = (I + P C'R^-1C)^-1 P C' R^-1`` with ``R^-1 =
+    diag(precision)``; a zero precision (masked measurement) gives a zero column.
+    Returns ``(M, P, ok)`` with ``P`` the prediction covariance.
+    """
+    Gi = (C.T * precision) @ C
+    sol = solve_dare(Phi.T, Gi, Gam @ Qn @ Gam.T)
+    P = sol.X
+    n = P.shape[0]
+    M = jnp.linalg.solve(jnp.eye(n) + P @ Gi, P @ C.T * precision)
+    return M, P, sol.ok

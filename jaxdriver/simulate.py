@@ -1,0 +1,252 @@
+"""Closed-loop simulation of a trial (MODEL.md §8): the noise-free prediction
+``delta_sim``, the stochastic simulation, and the modelled noise RMS (§10).
+
+The closed loop is linear and time-invariant and starts at rest, so the prediction
+is computed as convolutions instead of a per-step loop. With ``c`` the driver's
+command and all signals zero before ``k = 0``:
+
+    c = kappa~ * c + q,        q(k) = kappa0 x_hat(k - D | k - D)   (filter-then-predict)
+    q = r_c * c(. - D - 1) + sum_ch alpha_ch[r_ch * world_ch] + alpha_v[target term]
+
+where ``r_ch(t) = kappa0 A_bar^t M_ch`` are the estimator's Markov parameters (rows
+``kappa0 A_bar^t`` built by doubling: one matrix product per power of two),
+``world_ch`` the world's responses to ``c`` and to the recorded forcing, and
+``alpha_v, alpha_e`` the fractional visual and vestibular delays. The scalar loop is
+solved exactly as a power series: ``c = (1 - l)^-1 e`` by Newton's iteration with FFT
+products. The preview points are shifted copies of one target signal, so their
+Markov sequences are summed into one look-ahead filter before convolving; the first
+``N_p`` samples, where part of the preview window lies before the driver's first
+measurement, are corrected exactly by an equivalent initial estimator state.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxdriver.experiment import DriverParams
+from jaxdriver.lqg import DriverGains, driver_gains
+from jaxdriver.plant import (
+    Conditions,
+    DriverModel,
+    TrialKind,
+    driver_model,
+    effective_preview,
+    split_delay,
+    world_model,
+)
+
+
+class TrialSignals(NamedTuple):
+    """Recorded inputs of one trial, each ``(N,)``, and the world's response to the
+    forcing alone (``(N, 4)``: y, psi, a_ve, w_ve with no steering), which does not
+    depend on the driver."""
+
+    f_t: jnp.ndarray
+    f_v: jnp.ndarray
+    f_v_dot: jnp.ndarray
+    f_w: jnp.ndarray
+    free: jnp.ndarray
+
+
+def world_free_response(cond: Conditions, f_v, f_v_dot, f_w, Ts: float):
+    """World outputs ``[y, psi, a_ve, w_ve]`` driven by the forcing with ``u = 0``."""
+    world = world_model(cond, 1.0, 1.0, Ts)  # neuromuscular states stay at rest
+    f = jnp.stack([jnp.zeros_like(f_v), f_v, f_v_dot, f_w], axis=1)
+
+    def step(x, fk):
+        return world.A @ x + world.B @ fk, world.C[:4] @ x + world.D[:4] @ fk
+
+    _, out = jax.lax.scan(step, jnp.zeros(world.A.shape[0]), f)
+    return out
+
+
+def trial_signals(cond: Conditions, f_t, f_v, f_v_dot, f_w, Ts: float) -> TrialSignals:
+    arrays = [jnp.asarray(x, jnp.float64) for x in (f_t, f_v, f_v_dot, f_w)]
+    return TrialSignals(*arrays, world_free_response(cond, *arrays[1:], Ts))
+
+
+# ---------------------------------------------------------------------------
+# Sequence tools.
+
+
+def markov_rows(C, A, N: int):
+    """``C A^t`` for ``t = 0..N-1`` by doubling, shaped ``(N,) + C.shape``."""
+    R = C[None]
+    P = A
+    L = 1
+    while 2 * L <= N:
+        R = jnp.concatenate([R, R @ P])
+        P = P @ P
+        L *= 2
+    if L < N:
+        R = jnp.concatenate([R, R[: N - L] @ P])
+    return R
+
+
+def fft_size(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n (fast FFT sizes)."""
+    best = 1 << math.ceil(math.log2(max(n, 1)))
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+def _conv(a, b, n: int):
+    """First ``n`` samples of the linear convolution of two sequences."""
+    L = fft_size(a.shape[0] + b.shape[0])
+    return jnp.fft.irfft(jnp.fft.rfft(a, L) * jnp.fft.rfft(b, L), L)[:n]
+
+
+def series_inverse(a, N: int):
+    """First N coefficients of ``1 / a(z)`` (``a[0] = 1``) by Newton's iteration,
+    ``g <- g (2 - a g)``, which doubles the number of exact coefficients each step."""
+    g = jnp.ones(1) / a[0]
+    n = 1
+    while n < N:
+        n = min(2 * n, N)
+        g = jnp.pad(g, (0, n - g.shape[0]))
+        ag = _conv(a[:n], g, n)
+        g = _conv(g, (-ag).at[0].add(2.0), n)
+    return g
+
+
+def fractional_delay(x, d, n_out: int | None = None):
+    """``y(k) = x(k - d)`` with ``d = i + f`` samples: ``(1 - f) x(k - i) + f x(k - i - 1)``,
+    zero outside ``x`` (MODEL.md §9). ``d`` may be negative (an advance)."""
+    n_out = x.shape[0] if n_out is None else n_out
+    i, f = split_delay(d)
+    k = jnp.arange(n_out) - i
+
+    def take(idx):
+        ok = (idx >= 0) & (idx < x.shape[0])
+        return jnp.where(ok, x[jnp.clip(idx, 0, x.shape[0] - 1)], 0.0)
+
+    return (1 - f) * take(k) + f * take(k - 1)
+
+
+# ---------------------------------------------------------------------------
+# Prediction.
+
+
+class Prediction(NamedTuple):
+    delta: jnp.ndarray  # (N,) world steering angle, noise-free
+    command: jnp.ndarray  # (N,) driver command delta_hat
+    ok: jnp.ndarray  # bool: Riccati solves converged, result finite
+
+
+def _target_terms(model: DriverModel, gains: DriverGains, kind: TrialKind, F0, N: int):
+    """Columns whose Markov sequences make the look-ahead filter and its start-up
+    correction, plus its anticausal taps ``G(-s) = kappa0 w_s``."""
+    n_prev = kind.sizes.n_prev
+    S = n_prev - 1
+    MT = gains.M[:, :n_prev]
+    A = gains.A_bar
+
+    # w_s = sum_{n >= s} A^(n-s) M_n, by Horner from the farthest point.
+    def horner(w, m_s):
+        w = A @ w + m_s
+        return w, w
+
+    _, ws = jax.lax.scan(horner, jnp.zeros(A.shape[0]), MT.T[::-1])
+    ws = ws[::-1]  # ws[s] = w_s
+    # Preview points seen before the first measurement: x_corr = sum_{s>=1} A^s m_s,
+    # m_s = sum_{n >= s} M_n F0(n - s).
+    n = jnp.arange(n_prev)
+    lag = n[:, None] - n[None, :]
+    TF = jnp.where(lag >= 0, F0[jnp.clip(lag, 0, n_prev - 1)], 0.0)
+    m = MT @ TF
+
+    def corr(x, m_s):
+        return A @ (x + m_s), None
+
+    x_corr, _ = jax.lax.scan(corr, jnp.zeros(A.shape[0]), m.T[1:][::-1])
+    anticausal = ws[1:][::-1] @ gains.kappa0  # G(-S) .. G(-1)
+    del S, N
+    return ws[0], x_corr, anticausal
+
+
+def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
+            Ts: float) -> Prediction:
+    """Noise-free closed-loop steering ``delta_sim`` of one trial (MODEL.md §8).
+
+    Pure and jit/vmap-able in ``p``, ``cond`` and ``sig``; ``kind`` and ``Ts`` are
+    static. Gradients flow to every parameter (delays and preview through their
+    fractional parts, MODEL.md §9).
+    """
+    N = sig.f_t.shape[0]
+    sizes = kind.sizes
+    model = driver_model(p, cond, kind, Ts)
+    gains = driver_gains(model, p.q_delta, sizes)
+    world = world_model(cond, p.w_nm, p.z_nm, Ts)
+
+    # World responses to a command impulse: outputs at t >= 1 are C A^(t-1) B_u.
+    rows_w = markov_rows(world.C, world.A, N - 1) @ world.B[:, 0]
+    h_u = jnp.concatenate([jnp.zeros((1, 5)), rows_w])  # (N, 5): y, psi, a_ve, w_ve, delta
+
+    n_prev = sizes.n_prev
+    M = gains.M
+    dist = cond.U * Ts * model.n_points
+    cols = [
+        -M[:, :n_prev].sum(1),  # y, through every preview point
+        -M[:, :n_prev] @ dist,  # psi
+        M[:, n_prev],  # a_ve
+        M[:, n_prev + 1],  # w_ve
+        gains.B_bar,  # past command
+    ]
+    S = n_prev - 1
+    if kind.has_target:
+        _, T_t = effective_preview(kind.uses_preview, p)
+        F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
+        w0, x_corr, anticausal = _target_terms(model, gains, kind, F0, N)
+        cols += [w0, x_corr]
+    rows = markov_rows(gains.kappa0, gains.A_bar, N)  # (N, n)
+    R = rows @ jnp.stack(cols, axis=1)
+
+    L = fft_size(2 * (N + S) + sizes.d_max + 4)
+    k = jnp.arange(L // 2 + 1)
+    z_inv = jnp.exp(-2j * jnp.pi * k / L)  # spectrum of a one-sample delay
+
+    def delay_op(d):
+        i, f = split_delay(d)
+        return z_inv**i * ((1 - f) + f * z_inv)
+
+    alpha_v = delay_op(p.tau_vi / Ts)
+    alpha_e = delay_op(p.tau_ve / Ts)
+    F = lambda x: jnp.fft.rfft(x, L)  # noqa: E731
+    r_y, r_psi, r_a, r_w, r_c = (F(R[:, i]) for i in range(5))
+    h_y, h_psi, h_a, h_w, h_delta = (F(h_u[:, i]) for i in range(5))
+
+    # Loop: the command's effect on itself.
+    D = model.D
+    j = jnp.arange(sizes.d_max)
+    kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(gains.kappa)
+    loop = (F(kappa_seq) + r_c * z_inv ** (D + 1)
+            + alpha_v * (r_y * h_y + r_psi * h_psi) + alpha_e * (r_a * h_a + r_w * h_w))
+    loop = jnp.fft.irfft(loop, L)[:N]
+
+    # Exogenous drive: forcing through the world, target through the visual channel.
+    free = [F(sig.free[:, i]) for i in range(4)]
+    vis = r_y * free[0] + r_psi * free[1]
+    if kind.has_target:
+        G = jnp.concatenate([anticausal, R[:, 5]])
+        theta = _conv(F0, G, N + S)[S:] - R[:, 6]
+        vis = vis + F(theta)
+    drive = jnp.fft.irfft(alpha_v * vis + alpha_e * (r_a * free[2] + r_w * free[3]), L)[:N]
+
+    command = _conv(series_inverse((-loop).at[0].add(1.0), N), drive, N)
+    delta = jnp.fft.irfft(h_delta * F(command), L)[:N]
+    ok = gains.ok & jnp.all(jnp.isfinite(delta))
+    delta = jnp.where(ok, delta, 0.0)
+    return Prediction(delta, jnp.where(ok, command, 0.0), ok)
