@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import numbers
 from collections.abc import Iterable, Mapping, Sequence
 
@@ -76,9 +77,11 @@ _STABILITY_RADIUS = 1.0
 # Starting polynomials are kept a hair inside the unit circle so that the first
 # Levenberg-Marquardt point is admissible even when a root sits on the circle.
 _MAX_START_RADIUS = 1.0 - 1e-6
-_SRIV_ITER = 8
-_SRIV_PASSES = 2  # backfitting passes over the inputs
-_SRIV_REL_TOL = 1e-7
+# Starting values (`_starts`): backfitting rounds of SRIV, then of RIV with a noise model;
+# Levenberg-Marquardt runs from the best few of the RIV iterates.
+_SRIV_ROUNDS = 4
+_RIV_ROUNDS = 8
+_N_STARTS = 3
 # Long AR of Hannan-Rissanen: order max(floor, factor * (nc + nd)), at most N/_AR_MAX_FRAC.
 _AR_ORDER_FLOOR = 20
 _AR_ORDER_FACTOR = 4
@@ -503,27 +506,59 @@ class _Problem:
         e = eps[self.burn_in :]
         return float(e @ e)
 
-    def jacobian(self, theta, eps, w, v) -> np.ndarray:
-        """``d eps / d theta`` on the cost samples, by the sensitivity filters.
-
-        From ``F_i w_i = B_i u_i``, ``C eps = D v``:
+    def _blocks(self, theta, eps, w, v):
+        """The sensitivity signals: ``(signal, first lag, number of coefficients)`` per
+        polynomial, in the order of ``theta``. From ``F_i w_i = B_i u_i``, ``C eps = D v``:
         ``d eps/d b_ij = -D/(C F_i) u_i(t - nk_i - j)``,
         ``d eps/d f_ij = +D/(C F_i) w_i(t - j)``,
-        ``d eps/d c_j = -1/C eps(t - j)``, ``d eps/d d_j = +1/C v(t - j)``;
-        every column of one block is a shift of one filtered signal.
-        """
-        B, F, C, D = self.unpack(theta)
-        t0, cols = self.burn_in, []
+        ``d eps/d c_j = -1/C eps(t - j)``, ``d eps/d d_j = +1/C v(t - j)``:
+        every column of one block is a shift of one filtered signal."""
+        _, F, C, D = self.unpack(theta)
+        blocks = []
         for nb, nf, f, us, wi in zip(self.s.nb, self.s.nf, F, self.us, w, strict=True):
             g = lfilter(D, np.convolve(C, f), np.stack([us, wi]), axis=-1)
-            cols.append(-_lagged(g[0], range(nb), t0))
-            if nf:
-                cols.append(_lagged(g[1], range(1, nf + 1), t0))
-        if self.s.nc:
-            cols.append(-_lagged(lfilter([1.0], C, eps), range(1, self.s.nc + 1), t0))
-        if self.s.nd:
-            cols.append(_lagged(lfilter([1.0], C, v), range(1, self.s.nd + 1), t0))
-        return np.concatenate(cols, axis=1)
+            blocks += [(-g[0], 0, nb), (g[1], 1, nf)]
+        sens = lfilter([1.0], C, np.stack([eps, v]), axis=-1)
+        return blocks + [(-sens[0], 1, self.s.nc), (sens[1], 1, self.s.nd)]
+
+    def jacobian(self, theta, eps, w, v) -> np.ndarray:
+        """``d eps / d a`` on the cost samples, ``theta = basis @ a`` (`basis`).
+
+        The coordinates ``a`` expand each polynomial's free part in the difference basis
+        ``q^-(first + L - 1 - j) (1 - q^-1)^j``, j = 0..L-1 (the delta-operator form): at
+        a high sampling rate the roots crowd near z = 1 and the plain-coefficient
+        Jacobian has a condition number ~1e11 (driver-like data at 100 Hz), beyond what
+        normal equations resolve, while in this basis it is ~1e4-1e5. A column is the
+        block's signal differenced ``j`` times (zero initial state) and shifted.
+        """
+        n, t0 = self.y.shape[0], self.burn_in
+        J = np.empty((n - t0, self.s.n_params))
+        col = 0
+        for sig, first, count in self._blocks(theta, eps, w, v):
+            diffs = [sig]
+            for _ in range(count - 1):
+                diffs.append(np.diff(diffs[-1], prepend=0.0))
+            max_lag = first + count - 1
+            pad = max(max_lag - t0, 0)
+            for j in range(count):
+                d = np.concatenate([np.zeros(pad), diffs[j]]) if pad else diffs[j]
+                lag = first + count - 1 - j
+                J[:, col] = d[pad + t0 - lag : pad + n - lag]
+                col += 1
+        return J
+
+    @functools.cached_property
+    def basis(self) -> np.ndarray:
+        """Block-diagonal map from difference-basis coordinates to coefficients."""
+        sizes = [k for nb, nf in zip(self.s.nb, self.s.nf, strict=True) for k in (nb, nf)]
+        T = np.zeros((self.s.n_params, self.s.n_params))
+        pos = 0
+        for size in [*sizes, self.s.nc, self.s.nd]:
+            for j in range(size):
+                for r in range(j + 1):
+                    T[pos + size - 1 - j + r, pos + j] = math.comb(j, r) * (-1) ** r
+            pos += size
+        return T
 
 
 def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _LM_MAX_ITER):
@@ -550,7 +585,7 @@ def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _
         g = evecs.T @ (Js.T @ e)
         accepted = False
         while lam <= _LM_LAMBDA_MAX:
-            trial = theta - (evecs @ (g / (evals + lam))) / scale
+            trial = theta - problem.basis @ ((evecs @ (g / (evals + lam))) / scale)
             if problem.admissible(trial):
                 eps_t, w_t, v_t = problem.residuals(trial)
                 cost_t = problem.cost(eps_t)
@@ -572,46 +607,31 @@ def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _
 # Starting values.
 
 
-def _sriv(y, us, nb, nf, start, F0=None):
-    """Simplified refined IV (Young) for ``y = B/F us + noise``; ``us`` already delayed.
+def _riv_step(partial, us, w, F, C, D, nb, nf, start):
+    """One refined instrumental-variable step (Young's RIV) for ``partial = B/F us + noise``.
 
-    Prefiltering by ``1/F`` and instruments from the noise-free auxiliary model
-    ``x = B/F us`` make the estimate consistent under coloured noise; the first pass
-    (no auxiliary model yet) is least squares.
+    Regressors and instruments are prefiltered by ``D/(C F)``, the current inverse noise
+    model times ``1/F``; the instruments take the noise-free auxiliary output ``w`` in
+    place of the output. With ``C = D = 1`` this is SRIV. ``w=None`` (no auxiliary model
+    yet) uses delayed inputs as instruments (basic IV): consistent whatever the noise
+    colour, where least squares would fit the noise dynamics. Returns ``B`` and a
+    stabilised ``F``. ``us`` is already delayed by ``nk``.
     """
     b_lags = range(nb)
     if nf == 0:
-        return _ls(_lagged(us, b_lags, start), y[start:]), np.ones(1)
-    F = np.ones(1) if F0 is None else F0
-    B = None
-    prev = None
-    for _ in range(_SRIV_ITER):
-        yf = lfilter([1.0], F, y)
-        uf = lfilter([1.0], F, us)
-        phi = np.concatenate(
-            [-_lagged(yf, range(1, nf + 1), start), _lagged(uf, b_lags, start)], axis=1
-        )
-        if B is None:
-            # Basic IV with delayed inputs as instruments: consistent whatever the noise
-            # colour, where least squares would fit the noise dynamics instead.
-            zeta = np.concatenate(
-                [_lagged(uf, range(nb, nb + nf), start), _lagged(uf, b_lags, start)], axis=1
-            )
-            theta = _ls(zeta.T @ phi, zeta.T @ yf[start:])
-        else:
-            xf = lfilter([1.0], F, lfilter(B, F, us))
-            zeta = np.concatenate(
-                [-_lagged(xf, range(1, nf + 1), start), _lagged(uf, b_lags, start)], axis=1
-            )
-            theta = _ls(zeta.T @ phi, zeta.T @ yf[start:])
-        F = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_START_RADIUS)[0]
-        B = theta[nf:]
-        if prev is not None and np.linalg.norm(theta - prev) <= _SRIV_REL_TOL * np.linalg.norm(
-            theta
-        ):
-            break
-        prev = theta
-    return B, F
+        uf, yf = lfilter(D, C, np.stack([us, partial]), axis=-1)
+        return _ls(_lagged(uf, b_lags, start), yf[start:]), np.ones(1)
+    sig = np.stack([partial, us] if w is None else [partial, us, w])
+    filtered = lfilter(D, np.convolve(C, F), sig, axis=-1)
+    yf, uf = filtered[0], filtered[1]
+    phi = np.concatenate([-_lagged(yf, range(1, nf + 1), start), _lagged(uf, b_lags, start)], 1)
+    if w is None:
+        zeta = np.concatenate([_lagged(uf, range(nb, nb + nf), start), phi[:, nf:]], 1)
+    else:
+        zeta = np.concatenate([-_lagged(filtered[2], range(1, nf + 1), start), phi[:, nf:]], 1)
+    theta = _ls(zeta.T @ phi, zeta.T @ yf[start:])
+    F_new = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_START_RADIUS)[0]
+    return theta[nf:], F_new
 
 
 def _noise_start(v, nc, nd, start):
@@ -640,36 +660,40 @@ def _noise_start(v, nc, nd, start):
     )
 
 
-def _start(y, U, s: _Structure, nk, burn_in, problem: _Problem):
-    """Consistent start in three stages.
+def _starts(problem: _Problem) -> list[np.ndarray]:
+    """Consistent starting points, best (lowest BJ cost) first.
 
-    1. SRIV per input, backfitting over the inputs: ``B_i/F_i`` from noise-free
-       instruments (consistent under coloured noise, but of high variance when the
-       noise shares the input's band, as a driver's remnant does);
-    2. an output-error refinement (prediction error with ``C = D = 1``: the
-       simulation error, consistent for ``B_i/F_i`` whatever the noise colour, and
-       weighted by the input spectrum rather than by the inverse noise model, which
-       makes it far less prone to poor local minima than the full criterion);
-    3. Hannan-Rissanen for ``C/D`` from the output-error residual.
+    SRIV rounds (``C = D = 1``) by backfitting over the inputs give ``B_i/F_i``; then
+    RIV rounds alternate a Hannan-Rissanen noise model fitted to the deterministic
+    residual with an RIV step per input prefiltered by it. The prefilter weights the
+    frequencies the BJ criterion weights: without it (SRIV alone) a driver-like record,
+    whose noise shares the low band of the inputs, spends F/B degrees of freedom on
+    near-cancelling pole-zero pairs at z ~ 1 that prediction-error refinement cannot
+    undo. RIV iterates are not monotone in the BJ cost, so every round is a candidate.
     """
-    m = U.shape[1]
+    s, y = problem.s, problem.y
+    m, t0 = problem.U.shape[1], problem.burn_in
     B = [np.zeros(nb) for nb in s.nb]
     F = [np.ones(1 + nf) for nf in s.nf]
     w = [np.zeros_like(y) for _ in range(m)]
-    for _ in range(_SRIV_PASSES if m > 1 else 1):
+    one = np.ones(1)
+    C, D = one, one
+    candidates = []
+    for r in range(_SRIV_ROUNDS + _RIV_ROUNDS + 1):
+        if r >= _SRIV_ROUNDS:
+            C, D = _noise_start(y - sum(w), s.nc, s.nd, t0)
+            theta = problem.pack(B, F, C, D)
+            if problem.admissible(theta):
+                candidates.append((problem.cost(problem.residuals(theta)[0]), theta))
+        if r == _SRIV_ROUNDS + _RIV_ROUNDS:
+            break
         for i in range(m):
             partial = y - (sum(w) - w[i])
-            F0 = F[i] if np.any(B[i]) else None
-            B[i], F[i] = _sriv(partial, problem.us[i], s.nb[i], s.nf[i], burn_in, F0)
+            aux = w[i] if np.any(B[i]) else None
+            B[i], F[i] = _riv_step(partial, problem.us[i], aux, F[i], C, D, s.nb[i], s.nf[i], t0)
             w[i] = lfilter(B[i], F[i], problem.us[i])
-    one = np.ones(1)
-    if s.nc or s.nd:
-        oe = _Problem(y, U, dataclasses.replace(s, nc=0, nd=0), nk, burn_in)
-        theta_oe, _ = _levenberg_marquardt(oe, oe.pack(B, F, one, one))
-        B, F, _, _ = oe.unpack(theta_oe)
-        w = [lfilter(b, f, us) for b, f, us in zip(B, F, problem.us, strict=True)]
-    C, D = _noise_start(y - sum(w), s.nc, s.nd, burn_in)
-    return problem.pack(B, F, C, D)
+    candidates.sort(key=lambda c: c[0])
+    return [theta for _, theta in candidates]
 
 
 # ----------------------------------------------------------------------------------------
@@ -684,12 +708,20 @@ class _Fit:
     problem: _Problem
 
 
-def _fit_fixed(y, U, s: _Structure, nk, burn_in, theta0=None) -> _Fit:
+def _fit_fixed(y, U, s: _Structure, nk, burn_in, theta0=None, max_iter=_LM_MAX_ITER) -> _Fit:
+    """Prediction-error fit at fixed delays: Levenberg-Marquardt from ``theta0`` if given
+    (a warm start), else from the best few `_starts`, keeping the lowest cost."""
     problem = _Problem(y, U, s, nk, burn_in)
-    if theta0 is None or not problem.admissible(theta0):
-        theta0 = _start(y, U, s, nk, burn_in, problem)
-    theta, cost = _levenberg_marquardt(problem, theta0)
-    return _Fit(tuple(nk), theta, cost, problem)
+    if theta0 is not None and problem.admissible(theta0):
+        starts = [theta0]
+    else:
+        starts = _starts(problem)[:_N_STARTS]
+    best = None
+    for start in starts:
+        theta, cost = _levenberg_marquardt(problem, start, max_iter)
+        if best is None or cost < best[1]:
+            best = (theta, cost)
+    return _Fit(tuple(nk), best[0], best[1], problem)
 
 
 def _finish(fit: _Fit) -> BoxJenkinsModel:
@@ -716,25 +748,26 @@ def _finish(fit: _Fit) -> BoxJenkinsModel:
 
 
 def _screen_delays(fit: _Fit, i: int, candidates: Sequence[int]):
-    """Concentrated BJ loss for each delay of input ``i``: F_i, C, D and the other inputs
-    held at ``fit``, ``B_i`` re-estimated by linear least squares (``eps`` is linear in
-    ``B_i``). Returns the costs and the ``B_i`` of each candidate."""
+    """Cheap BJ cost of each candidate delay of input ``i``.
+
+    ``C, D`` and the other inputs are held at ``fit``; ``B_i, F_i`` are re-estimated at
+    the candidate delay by one RIV step prefiltered by the current model (linear, so no
+    local minima), and the BJ cost is evaluated there. Returns the costs and the
+    ``(B_i, F_i)`` of each candidate, as warm starts for the full fits.
+    """
     problem = fit.problem
     B, F, C, D = problem.unpack(fit.theta)
-    t0, nb = problem.burn_in, problem.s.nb[i]
-    w_others = sum(
-        lfilter(b, f, us) for j, (b, f, us) in enumerate(zip(B, F, problem.us)) if j != i
-    )
-    target = lfilter(D, C, problem.y - w_others)[t0:]
-    z = lfilter(D, np.convolve(C, F[i]), problem.U[:, i])
-    costs, coefs = [], []
+    t0, nb, nf = problem.burn_in, problem.s.nb[i], problem.s.nf[i]
+    w = [lfilter(b, f, us) for b, f, us in zip(B, F, problem.us, strict=True)]
+    partial = problem.y - (sum(w) - w[i])
+    costs, params = [], []
     for k in candidates:
-        X = _lagged(z, range(k, k + nb), t0)
-        b, *_ = np.linalg.lstsq(X, target, rcond=None)
-        r = target - X @ b
-        costs.append(float(r @ r))
-        coefs.append(b)
-    return np.array(costs), coefs
+        us = _delay(problem.U[:, i], k)
+        b, f = _riv_step(partial, us, w[i], F[i], C, D, nb, nf, t0)
+        eps = lfilter(D, C, partial - lfilter(b, f, us))[t0:]
+        costs.append(float(eps @ eps))
+        params.append((b, f))
+    return np.array(costs), params
 
 
 def _arx_delays(y, U, s: _Structure, candidates, burn_in) -> list[int]:
@@ -774,11 +807,12 @@ def _arx_delays(y, U, s: _Structure, candidates, burn_in) -> list[int]:
 def _search_delays(y, U, s: _Structure, candidates, burn_in) -> _Fit:
     """Coordinate search over inputs of the BJ loss in the integer delays.
 
-    Each step screens every candidate delay of one input by the concentrated loss
-    (`_screen_delays`), then runs full prediction-error fits (warm-started) of the best
-    few and of the neighbours of the current delay, and moves to the best full fit.
-    Every loss compared uses the same cost samples (``burn_in`` covers the longest lag
-    of the whole range), so the comparison is of one criterion.
+    Start: ARX screening (`_arx_delays`) and a full fit there. Each step screens every
+    candidate delay of one input (`_screen_delays`), runs warm-started prediction-error
+    fits of the best few and of the two neighbours of the current delay, and moves to
+    the best full fit; passes stop when no delay moves. Every loss compared uses the same
+    cost samples (``burn_in`` covers the longest lag of the whole range), so all fits
+    are scored by one criterion.
     """
     m = U.shape[1]
     nk = tuple(_arx_delays(y, U, s, candidates, burn_in))
@@ -790,7 +824,7 @@ def _search_delays(y, U, s: _Structure, candidates, burn_in) -> _Fit:
             cands = candidates[i]
             if len(cands) == 1:
                 continue
-            costs, coefs = _screen_delays(current, i, cands)
+            costs, params = _screen_delays(current, i, cands)
             order = list(np.argsort(costs, kind="stable")[:_DELAY_FULL_FITS])
             here = cands.index(current.nk[i])
             order += [j for j in (here - 1, here + 1) if 0 <= j < len(cands)]
@@ -799,18 +833,21 @@ def _search_delays(y, U, s: _Structure, candidates, burn_in) -> _Fit:
                 trial_nk = current.nk[:i] + (cands[j],) + current.nk[i + 1 :]
                 if trial_nk in fits:
                     continue
-                B_try = list(B)
-                B_try[i] = coefs[j]
-                theta0 = current.problem.pack(B_try, F, C, D)
+                B_try, F_try = list(B), list(F)
+                B_try[i], F_try[i] = params[j]
+                theta0 = current.problem.pack(B_try, F_try, C, D)
                 fits[trial_nk] = _fit_fixed(y, U, s, trial_nk, burn_in, theta0)
-            line = [fits[t] for t in fits if t[:i] + t[i + 1 :] == current.nk[:i] + current.nk[i + 1 :]]
-            best = min(line, key=lambda f: f.cost)
+            others = current.nk[:i] + current.nk[i + 1 :]
+            best = min(
+                (f for t, f in fits.items() if t[:i] + t[i + 1 :] == others),
+                key=lambda f: f.cost,
+            )
             if best.cost < current.cost:
                 current, moved = best, True
         if not moved:
             break
-    # A fresh (SRIV) start at the chosen delays guards against a warm start that
-    # settled in a poorer local minimum of the parameters.
+    # Fresh starts at the chosen delays guard against a warm start that settled in a
+    # poorer local minimum of the parameters.
     fresh = _fit_fixed(y, U, s, current.nk, burn_in)
     return fresh if fresh.cost < current.cost else current
 

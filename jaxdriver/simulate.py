@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from jaxdriver.experiment import DriverParams
 from jaxdriver.lqg import DriverGains, driver_gains
+from jaxdriver.riccati import solve_stein
 from jaxdriver.plant import (
     Conditions,
     DriverModel,
@@ -177,14 +178,8 @@ def _target_terms(model: DriverModel, gains: DriverGains, kind: TrialKind, F0, N
     return ws[0], x_corr, anticausal
 
 
-def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
-            Ts: float) -> Prediction:
-    """Noise-free closed-loop steering ``delta_sim`` of one trial (MODEL.md §8).
-
-    Pure and jit/vmap-able in ``p``, ``cond`` and ``sig``; ``kind`` and ``Ts`` are
-    static. Gradients flow to every parameter (delays and preview through their
-    fractional parts, MODEL.md §9).
-    """
+def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind, Ts: float,
+          noise=None):
     N = sig.f_t.shape[0]
     sizes = kind.sizes
     model = driver_model(p, cond, kind, Ts)
@@ -228,25 +223,128 @@ def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKin
     r_y, r_psi, r_a, r_w, r_c = (F(R[:, i]) for i in range(5))
     h_y, h_psi, h_a, h_w, h_delta = (F(h_u[:, i]) for i in range(5))
 
-    # Loop: the command's effect on itself.
+    # Loop: the command's effect on itself, through the world and through the
+    # driver's own knowledge of it.
     D = model.D
     j = jnp.arange(sizes.d_max)
     kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(gains.kappa)
-    loop = (F(kappa_seq) + r_c * z_inv ** (D + 1)
-            + alpha_v * (r_y * h_y + r_psi * h_psi) + alpha_e * (r_a * h_a + r_w * h_w))
-    loop = jnp.fft.irfft(loop, L)[:N]
+    through_world = alpha_v * (r_y * h_y + r_psi * h_psi) + alpha_e * (r_a * h_a + r_w * h_w)
+    loop = jnp.fft.irfft(F(kappa_seq) + r_c * z_inv ** (D + 1) + through_world, L)[:N]
 
     # Exogenous drive: forcing through the world, target through the visual channel.
     free = [F(sig.free[:, i]) for i in range(4)]
-    vis = r_y * free[0] + r_psi * free[1]
+    drive = alpha_v * (r_y * free[0] + r_psi * free[1]) + alpha_e * (r_a * free[2] + r_w * free[3])
     if kind.has_target:
         G = jnp.concatenate([anticausal, R[:, 5]])
         theta = _conv(F0, G, N + S)[S:] - R[:, 6]
-        vis = vis + F(theta)
-    drive = jnp.fft.irfft(alpha_v * vis + alpha_e * (r_a * free[2] + r_w * free[3]), L)[:N]
+        drive = drive + alpha_v * F(theta)
+    drive = jnp.fft.irfft(drive, L)[:N]
+    process = None
+    if noise is not None:  # process noise enters the world, not the driver's knowledge
+        process, measurement = noise
+        drive = drive + _conv(jnp.fft.irfft(through_world, L)[:N], process, N)
+
+        def kf(x, mv):
+            x = gains.A_bar @ x + mv
+            return x, gains.kappa0 @ x
+
+        _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), measurement @ M.T)
+        drive = drive + q_v  # measurement noise enters at the measurement time
 
     command = _conv(series_inverse((-loop).at[0].add(1.0), N), drive, N)
-    delta = jnp.fft.irfft(h_delta * F(command), L)[:N]
+    applied = command if process is None else command + process
+    delta = jnp.fft.irfft(h_delta * F(applied), L)[:N]
     ok = gains.ok & jnp.all(jnp.isfinite(delta))
-    delta = jnp.where(ok, delta, 0.0)
-    return Prediction(delta, jnp.where(ok, command, 0.0), ok)
+    return Prediction(jnp.where(ok, delta, 0.0), jnp.where(ok, command, 0.0), ok)
+
+
+def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
+            Ts: float) -> Prediction:
+    """Noise-free closed-loop steering ``delta_sim`` of one trial (MODEL.md §8).
+
+    Pure and jit/vmap-able in ``p``, ``cond`` and ``sig``; ``kind`` and ``Ts`` are
+    static. Gradients flow to every parameter (delays and preview through their
+    fractional parts, MODEL.md §9). Where a Riccati solve fails, ``ok`` is False and
+    the signals are zero.
+    """
+    return _loop(p, cond, sig, kind, Ts)
+
+
+def measurement_std(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
+    """Per-sample standard deviations of the driver noises: ``(w, v)`` with ``v`` one
+    per measurement row (0 for a masked preview point, whose gain is zero)."""
+    model = driver_model(p, cond, kind, Ts)
+    prec = model.precision
+    v_std = jnp.where(prec > 0, 1.0 / jnp.sqrt(jnp.where(prec > 0, prec, 1.0)), 0.0)
+    return jnp.sqrt(model.Qn[0, 0]), v_std
+
+
+def simulate_noisy(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
+                   Ts: float, key) -> Prediction:
+    """Stochastic closed-loop simulation: driver process noise ``w`` on the command and
+    measurement noises ``v`` (MODEL.md §7-8), drawn from ``key``."""
+    N = sig.f_t.shape[0]
+    w_std, v_std = measurement_std(p, cond, kind, Ts)
+    kw, kv = jax.random.split(key)
+    w = w_std * jax.random.normal(kw, (N,))
+    v = v_std * jax.random.normal(kv, (N, v_std.shape[0]))
+    return _loop(p, cond, sig, kind, Ts, noise=(w, v))
+
+
+def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
+    """Modelled noise amplitude (§4.2, §10): stationary RMS of ``delta`` produced by the
+    driver noises in closed loop, from a discrete Lyapunov equation.
+
+    The closed loop is written densely at real time: world, a buffer of past world
+    outputs, the base-time estimate and a buffer of past commands.
+    """
+    sizes = kind.sizes
+    model = driver_model(p, cond, kind, Ts)
+    gains = driver_gains(model, p.q_delta, sizes)
+    world = world_model(cond, p.w_nm, p.z_nm, Ts)
+    n = model.Phi.shape[0]
+    nb = sizes.d_max + sizes.n_long + 2  # output lags up to max(i_v, i_e) + 1
+    nc = sizes.d_max + 1
+    X0, OB, XI, CB = 0, 10, 10 + 4 * nb, 10 + 4 * nb + n
+    ncl = CB + nc
+
+    def lag_row(s, lag):
+        buf = jnp.zeros(ncl).at[OB + s * nb + jnp.clip(lag - 1, 0, nb - 1)].set(1.0)
+        now = jnp.zeros(ncl).at[X0:OB].set(world.C[s])
+        return jnp.where(lag == 0, now, buf)
+
+    U_Ts = cond.U * Ts
+    y0, y1 = lag_row(0, model.i_v), lag_row(0, model.i_v + 1)
+    p0, p1 = lag_row(1, model.i_v), lag_row(1, model.i_v + 1)
+    dist = U_Ts * model.n_points[:, None]
+    vis = (1 - model.f_v) * (-y0 - dist * p0) + model.f_v * (-y1 - dist * p1)
+    vest = jnp.stack([(1 - model.f_e) * lag_row(s, model.i_e) + model.f_e * lag_row(s, model.i_e + 1)
+                      for s in (2, 3)])
+    Z = jnp.concatenate([vis, vest])
+    D = model.D
+    # xi(k) = Xi X(k) + M v(k); c(k) = Crow X(k) + Cv v(k).
+    Xi = gains.M @ Z
+    Xi = Xi.at[:, XI:CB].add(gains.A_bar).at[:, CB + D].add(gains.B_bar)
+    j = jnp.arange(sizes.d_max)
+    kap = jnp.zeros(ncl).at[jnp.where(j < D, CB + D - j - 1, CB)].add(gains.kappa)
+    Crow = gains.kappa0 @ Xi + kap
+    Cv = gains.kappa0 @ gains.M
+
+    A = jnp.zeros((ncl, ncl))
+    A = A.at[X0:OB, X0:OB].set(world.A).at[X0:OB].add(jnp.outer(world.B[:, 0], Crow))
+    for s in range(4):
+        first = OB + s * nb
+        A = A.at[first, X0:OB].set(world.C[s])
+        A = A.at[first + 1 + jnp.arange(nb - 1), first + jnp.arange(nb - 1)].set(1.0)
+    A = A.at[XI:CB].set(Xi)
+    A = A.at[CB].set(Crow).at[CB + 1 + jnp.arange(nc - 1), CB + jnp.arange(nc - 1)].set(1.0)
+    Bw = jnp.zeros(ncl).at[X0:OB].set(world.B[:, 0])
+    Bv = jnp.zeros((ncl, Z.shape[0])).at[X0:OB].set(jnp.outer(world.B[:, 0], Cv))
+    Bv = Bv.at[XI:CB].set(gains.M).at[CB].set(Cv)
+    w_std, v_std = measurement_std(p, cond, kind, Ts)
+    Q = w_std**2 * jnp.outer(Bw, Bw) + (Bv * v_std**2) @ Bv.T
+    Sigma = solve_stein(A, Q)
+    c = jnp.zeros(ncl).at[X0 + 4].set(1.0)  # world delta
+    rms = jnp.sqrt(c @ Sigma @ c)
+    ok = gains.ok & jnp.isfinite(rms)
+    return jnp.where(ok, rms, 0.0), ok
