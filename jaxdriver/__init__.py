@@ -5,7 +5,7 @@ import jax
 # The model is ill-conditioned in float32 (Riccati solves at n ~ 200): float64 always.
 jax.config.update("jax_enable_x64", True)
 
-from jaxdriver.experiment import (  # noqa: E402
+from jaxdriver.experiment import (
     PARAM_NAMES,
     SEARCH_BOUNDS,
     TABLE5,
@@ -15,7 +15,7 @@ from jaxdriver.experiment import (  # noqa: E402
     TrialSpec,
     Vehicle,
 )
-from jaxdriver.metrics import vaf  # noqa: E402
+from jaxdriver.metrics import vaf
 
 __all__ = [
     "PARAM_NAMES",

@@ -31,7 +31,7 @@ class Vehicle:
     l_r: float
     C_f: float
     C_r: float
-    I: float  # noqa: E741 - the paper's symbol for yaw inertia
+    I: float
     G: float
     U: float
 
@@ -120,7 +120,7 @@ class DriverParams(NamedTuple):
     z_nm: jnp.ndarray
 
     @classmethod
-    def make(cls, **values) -> "DriverParams":
+    def make(cls, **values) -> DriverParams:
         missing = set(PARAM_NAMES) - set(values)
         if missing:
             raise ValueError(f"missing driver parameters: {sorted(missing)}")
@@ -199,3 +199,37 @@ def params_for_vehicle(table: dict, vehicle_name: str) -> dict[str, float]:
         out[name] = float(v)
     check_params(out)
     return out
+
+
+@dataclasses.dataclass
+class TrialData:
+    """One trial's record: conditions and sampled signals (``delta`` where measured)."""
+
+    spec: TrialSpec
+    f_t: np.ndarray
+    f_v: np.ndarray
+    f_w: np.ndarray
+    f_v_dot: np.ndarray
+    delta: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = len(self.f_t)
+        for name in ("f_v", "f_w", "f_v_dot", "delta"):
+            x = getattr(self, name)
+            if x is not None and len(x) != n:
+                raise ValueError(f"signal {name} has {len(x)} samples, f_t has {n}")
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.f_t)
+
+
+@dataclasses.dataclass
+class Experiment:
+    """An experiment: sample time and trials by name (Table 2 names for the built-in)."""
+
+    Ts: float
+    trials: dict[str, TrialData]
+
+    def time(self, name: str) -> np.ndarray:
+        return np.arange(self.trials[name].n_samples) * self.Ts

@@ -93,7 +93,7 @@ class Sizes:
         return self.n_prev + 2
 
     @classmethod
-    def for_trial(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> "Sizes":
+    def for_trial(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> Sizes:
         """Sizes that hold every parameter set inside ``bounds`` for this trial."""
         b = dict(SEARCH_BOUNDS if bounds is None else bounds)
 
@@ -111,7 +111,7 @@ class Sizes:
         n_reg = max(n_prev + 1, n_long + 2) if spec.has_target else 0
         return cls(n_long=n_long, n_prev=n_prev, n_reg=n_reg, d_max=d_max)
 
-    def cover(self, other: "Sizes") -> "Sizes":
+    def cover(self, other: Sizes) -> Sizes:
         return Sizes(*(max(a, b) for a, b in zip(dataclasses.astuple(self),
                                                   dataclasses.astuple(other))))
 
@@ -125,7 +125,7 @@ class Conditions(NamedTuple):
     l_r: jnp.ndarray
     C_f: jnp.ndarray
     C_r: jnp.ndarray
-    I: jnp.ndarray  # noqa: E741
+    I: jnp.ndarray
     G: jnp.ndarray
     U: jnp.ndarray
     W_t: jnp.ndarray
@@ -133,7 +133,7 @@ class Conditions(NamedTuple):
     W_w: jnp.ndarray
 
     @classmethod
-    def of(cls, spec: TrialSpec) -> "Conditions":
+    def of(cls, spec: TrialSpec) -> Conditions:
         v = dataclasses.asdict(spec.vehicle)
         v.update(W_t=spec.W_t, W_v=spec.W_v, W_w=spec.W_w)
         return cls(**{k: jnp.asarray(float(x)) for k, x in v.items()})
@@ -148,7 +148,7 @@ class TrialKind:
     has_target: bool
 
     @classmethod
-    def of(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> "TrialKind":
+    def of(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> TrialKind:
         return cls(Sizes.for_trial(spec, Ts, bounds), spec.uses_preview, spec.has_target)
 
 
@@ -266,7 +266,7 @@ def effective_preview(uses_preview: bool, p: DriverParams):
     return jnp.asarray(NO_PREVIEW_T_P), jnp.asarray(0.0)
 
 
-def driver_model(p: DriverParams, cond: "Conditions", kind: "TrialKind", Ts: float
+def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
                  ) -> DriverModel:
     """The driver's internal model (§7, §9) of one trial at base time."""
     sizes = kind.sizes

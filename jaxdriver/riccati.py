@@ -113,7 +113,7 @@ def _solve_bwd(res, cot):
     _, vjp = jax.vjp(lambda a, g, h: riccati_map(X, a, g, h), A, G, H)
     gA, gG, gH = vjp(Lam)
     zero = jnp.zeros_like
-    keep = lambda g: jnp.where(ok & jnp.all(jnp.isfinite(g)), g, zero(g))  # noqa: E731
+    keep = lambda g: jnp.where(ok & jnp.all(jnp.isfinite(g)), g, zero(g))
     return keep(gA), keep(gG), keep(gH)
 
 

@@ -22,14 +22,24 @@ measurement, are corrected exactly by an equivalent initial estimator state.
 from __future__ import annotations
 
 import math
+import operator
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jaxdriver.experiment import DriverParams
+from jaxdriver.experiment import (
+    SEARCH_BOUNDS,
+    TRIALS,
+    DriverParams,
+    Experiment,
+    TrialData,
+    params_for_vehicle,
+)
+from jaxdriver.forcing import generate_forcing
 from jaxdriver.lqg import DriverGains, driver_gains
-from jaxdriver.riccati import solve_stein
 from jaxdriver.plant import (
     Conditions,
     DriverModel,
@@ -39,6 +49,7 @@ from jaxdriver.plant import (
     split_delay,
     world_model,
 )
+from jaxdriver.riccati import solve_stein
 
 
 class TrialSignals(NamedTuple):
@@ -219,7 +230,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
 
     alpha_v = delay_op(p.tau_vi / Ts)
     alpha_e = delay_op(p.tau_ve / Ts)
-    F = lambda x: jnp.fft.rfft(x, L)  # noqa: E731
+    F = lambda x: jnp.fft.rfft(x, L)
     r_y, r_psi, r_a, r_w, r_c = (F(R[:, i]) for i in range(5))
     h_y, h_psi, h_a, h_w, h_delta = (F(h_u[:, i]) for i in range(5))
 
@@ -348,3 +359,138 @@ def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
     rms = jnp.sqrt(c @ Sigma @ c)
     ok = gains.ok & jnp.isfinite(rms)
     return jnp.where(ok, rms, 0.0), ok
+
+
+# ---------------------------------------------------------------------------
+# Whole experiments: trials of one kind are stacked and vmapped.
+
+
+class TrialGroup(eqx.Module):
+    """Trials sharing static structure (kind, length), stacked along axis 0."""
+
+    kind: TrialKind = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True)
+    vehicles: tuple[str, ...] = eqx.field(static=True)
+    cond: Conditions
+    sig: TrialSignals
+
+
+class PreparedExperiment(eqx.Module):
+    """An experiment as arrays, ready for repeated predictions (one compile per kind)."""
+
+    Ts: float = eqx.field(static=True)
+    groups: tuple[TrialGroup, ...]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for g in self.groups for n in g.names)
+
+    @property
+    def vehicles(self) -> tuple[str, ...]:
+        return tuple(sorted({v for g in self.groups for v in g.vehicles}))
+
+
+def prepare(experiment: Experiment, *, bounds: dict | None = None) -> PreparedExperiment:
+    """Group an experiment's trials by static structure; sizes come from ``bounds``
+    (default: the identification search box), so one compiled prediction serves every
+    parameter set inside them."""
+    Ts = experiment.Ts
+    buckets: dict = {}
+    for name, trial in experiment.trials.items():
+        kind = TrialKind.of(trial.spec, Ts, bounds)
+        buckets.setdefault((kind, trial.n_samples), []).append((name, trial))
+    groups = []
+    for (kind, _), members in buckets.items():
+        conds = [Conditions.of(t.spec) for _, t in members]
+        sigs = [trial_signals(c, t.f_t, t.f_v, t.f_v_dot, t.f_w, Ts)
+                for c, (_, t) in zip(conds, members)]
+        stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
+        groups.append(TrialGroup(kind, tuple(n for n, _ in members),
+                                 tuple(t.spec.vehicle_name for _, t in members),
+                                 stack(conds), stack(sigs)))
+    return PreparedExperiment(Ts, tuple(groups))
+
+
+def params_by_vehicle(table: dict, vehicles) -> dict[str, DriverParams]:
+    """Resolve a parameter table (values or per-vehicle objects) for each vehicle."""
+    return {v: DriverParams.make(**params_for_vehicle(table, v)) for v in vehicles}
+
+
+def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperiment
+                       ) -> dict[str, Prediction]:
+    """``delta_sim`` of every trial; ``params`` maps vehicle name to parameters.
+
+    Pure in ``params``: jit, vmap (over a population axis of the fields) and grad
+    apply.
+    """
+    out = {}
+    for g in prepared.groups:
+        p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
+        pred = jax.vmap(predict, in_axes=(0, 0, 0, None, None))(p, g.cond, g.sig, g.kind,
+                                                                prepared.Ts)
+        for i, name in enumerate(g.names):
+            out[name] = jax.tree.map(operator.itemgetter(i), pred)
+    return out
+
+
+def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
+    """``delta_sim`` of every trial for one parameter table (values or per-vehicle
+    objects), with array sizes that hold exactly these values."""
+    prepared = prepare(experiment, bounds=_bounds_covering(table, experiment))
+    params = params_by_vehicle(table, prepared.vehicles)
+    return _predict_experiment_jit(params, prepared)
+
+
+_predict_experiment_jit = jax.jit(predict_experiment)
+
+
+def generate_experiment(table: dict, *, trials=None, seed: int = 0, duration: float = 120.0,
+                        Ts: float = 0.01, noise: bool = True) -> Experiment:
+    """A synthetic experiment: Table 2 forcing drawn from ``seed`` and steering from the
+    model with parameters ``table`` (driver noise on by default)."""
+    names = list(TRIALS) if trials is None else list(trials)
+    unknown = [n for n in names if n not in TRIALS]
+    if unknown:
+        raise ValueError(f"unknown trial(s) {', '.join(unknown)}; known: A1..A14")
+    n_samples = round(duration / Ts)
+    if n_samples < 2:
+        raise ValueError(f"duration {duration} s is shorter than two samples at Ts={Ts}")
+    key = jax.random.PRNGKey(seed)
+    out = {}
+    for name in names:
+        spec = TRIALS[name]
+        k_force, k_noise = jax.random.split(jax.random.fold_in(key, int(name[1:])))
+        f = generate_forcing(k_force, spec, n_samples, Ts)
+        out[name] = TrialData(spec, *(np.asarray(x) for x in (f.f_t, f.f_v, f.f_w, f.f_v_dot)))
+    experiment = Experiment(Ts, out)
+    prepared = prepare(experiment, bounds=_bounds_covering(table, experiment))
+    params = params_by_vehicle(table, prepared.vehicles)
+    for g in prepared.groups:
+        for i, name in enumerate(g.names):
+            cond, sig = jax.tree.map(operator.itemgetter(i), (g.cond, g.sig))
+            p = params[g.vehicles[i]]
+            if noise:
+                k_noise = jax.random.fold_in(jax.random.PRNGKey(seed), 1000 + int(name[1:]))
+                pred = _simulate_noisy_jit(p, cond, sig, g.kind, Ts, k_noise)
+            else:
+                pred = _predict_jit(p, cond, sig, g.kind, Ts)
+            if not bool(pred.ok):
+                raise ValueError(f"trial {name}: the driver model has no stabilising solution "
+                                 "for these parameters")
+            out[name].delta = np.asarray(pred.delta)
+    return experiment
+
+
+_predict_jit = jax.jit(predict, static_argnums=(3, 4))
+_simulate_noisy_jit = jax.jit(simulate_noisy, static_argnums=(3, 4))
+
+
+def _bounds_covering(table: dict, experiment: Experiment) -> dict:
+    """The default search box, widened to hold the given parameter values."""
+    bounds = dict(SEARCH_BOUNDS)
+    vehicles = {t.spec.vehicle_name for t in experiment.trials.values()}
+    for v in vehicles:
+        for name, value in params_for_vehicle(table, v).items():
+            lo, hi = bounds[name]
+            bounds[name] = (min(lo, value), max(hi, value))
+    return bounds

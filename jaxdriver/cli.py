@@ -1,0 +1,190 @@
+"""The ``jaxdriver`` command.
+
+    jaxdriver demo [--out DIR]                   the built-in study (synthetic data)
+    jaxdriver generate OUT_DIR [--params P.json] [--trials A1,A7] [--seed N]
+                       [--duration 120] [--Ts 0.01] [--noise/--no-noise]
+    jaxdriver simulate EXP_DIR --params P.json --out OUT_DIR [--Ts TS]
+    jaxdriver bj EXP_DIR --out OUT_DIR
+
+Bad input gives one line naming the file and the problem, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxdriver import io
+from jaxdriver.experiment import TABLE5, TS_DEFAULT, Experiment, TrialData
+from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
+
+EXIT_INPUT = 2
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _params(path) -> dict:
+    return TABLE5 if path is None else io.load_params(path)
+
+
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return v
+
+
+def cmd_generate(args) -> None:
+    from jaxdriver.simulate import generate_experiment
+
+    table = _params(args.params)
+    trials = None if args.trials is None else [t.strip() for t in args.trials.split(",") if t]
+    _log(f"generating {len(trials or range(14))} trial(s), {args.duration:g} s at Ts={args.Ts:g}"
+         f" ({'with' if args.noise else 'without'} driver noise) ...")
+    t0 = time.perf_counter()
+    exp = generate_experiment(table, trials=trials, seed=args.seed, duration=args.duration,
+                              Ts=args.Ts, noise=args.noise)
+    io.write_files(args.out_dir, io.experiment_files(exp))
+    _log(f"wrote {args.out_dir} ({time.perf_counter() - t0:.1f} s)")
+
+
+def _decimate(exp: Experiment, Ts: float | None, path) -> Experiment:
+    """Resample an experiment to an integer multiple of its sample time (held inputs)."""
+    if Ts is None or abs(Ts - exp.Ts) <= 1e-12 * exp.Ts:
+        return exp
+    step = Ts / exp.Ts
+    if step < 1 or abs(step - round(step)) > 1e-9:
+        raise io.InputError(f"{path}: --Ts {Ts:g} is not an integer multiple of the "
+                            f"experiment's Ts {exp.Ts:g}")
+    m = round(step)
+    trials = {}
+    for name, t in exp.trials.items():
+        pick = lambda x: None if x is None else x[::m]  # noqa: E731
+        trials[name] = TrialData(t.spec, pick(t.f_t), pick(t.f_v), pick(t.f_w),
+                                 pick(t.f_v_dot), pick(t.delta))
+    return Experiment(exp.Ts * m, trials)
+
+
+def _vaf_summary(t, measured, simulated) -> dict:
+    out = {"vaf": vaf(measured, simulated)}
+    for key, window in (("vaf_id", ID_WINDOW), ("vaf_val", VAL_WINDOW)):
+        mask = window_mask(t, window)
+        if t[-1] >= window[1] - 1e-9 and np.any(measured[mask] != 0):
+            out[key] = vaf(measured[mask], simulated[mask])
+    return out
+
+
+def cmd_simulate(args) -> None:
+    from jaxdriver.simulate import predict_table
+
+    exp = _decimate(io.load_experiment(args.exp_dir), args.Ts, args.exp_dir)
+    table = io.load_params(args.params)
+    io.check_params_cover(args.params, table, {t.spec.vehicle_name for t in exp.trials.values()})
+    _log(f"simulating {len(exp.trials)} trial(s) at Ts={exp.Ts:g} ...")
+    t0 = time.perf_counter()
+    preds = predict_table(table, exp)
+    files, summary = {}, {"Ts": exp.Ts, "params": str(args.params), "trials": {}}
+    for name, trial in exp.trials.items():
+        pred = preds[name]
+        if not bool(pred.ok):
+            raise io.InputError(f"{args.params}: trial {name}: the driver model has no "
+                                "stabilising Riccati solution for these parameters")
+        t = exp.time(name)
+        d = np.asarray(pred.delta)
+        files[f"{name}.csv"] = io.csv_text({"t": t, "delta_sim": d})
+        entry = {"ok": True}
+        if trial.delta is not None and np.any(trial.delta != 0):
+            entry.update(_vaf_summary(t, trial.delta, d))
+        summary["trials"][name] = entry
+    files["summary.json"] = io.json_text(summary)
+    io.write_files(args.out, files)
+    _log(f"wrote {args.out} ({time.perf_counter() - t0:.1f} s)")
+    for name, e in summary["trials"].items():
+        if "vaf" in e:
+            print(f"{name:>4}  VAF {e['vaf']:6.2f} %")
+
+
+def cmd_bj(args) -> None:
+    from jaxdriver.boxjenkins import fit_trial
+
+    exp = io.load_experiment(args.exp_dir)
+    files, summary = {}, {"Ts": exp.Ts, "trials": {}}
+    for name, trial in exp.trials.items():
+        if trial.delta is None:
+            raise io.InputError(f"{args.exp_dir}: trial {name} has no measured 'delta' column")
+        _log(f"Box-Jenkins {name} ...")
+        forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
+        try:
+            model, entry = fit_trial(exp.time(name), trial.delta, forcing)
+        except ValueError as e:
+            raise io.InputError(f"{args.exp_dir}: trial {name}: {e}") from None
+        files[f"{name}.json"] = io.json_text(model.to_dict())
+        summary["trials"][name] = entry
+    files["summary.json"] = io.json_text(summary)
+    io.write_files(args.out, files)
+    for name, e in summary["trials"].items():
+        print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {e['vaf_val']:6.2f} %")
+
+
+def cmd_demo(args) -> None:
+    out = Path(args.out)
+    exp_dir, sim_dir = out / "experiment", out / "simulation"
+    cmd_generate(argparse.Namespace(out_dir=exp_dir, params=None, trials=None, seed=args.seed,
+                                    duration=120.0, Ts=TS_DEFAULT, noise=True))
+    params_file = out / "table5.json"
+    io.write_files(out, {"table5.json": io.json_text(TABLE5)})
+    cmd_simulate(argparse.Namespace(exp_dir=exp_dir, params=params_file, out=sim_dir, Ts=None))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jaxdriver", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="write a synthetic experiment directory")
+    g.add_argument("out_dir", type=Path)
+    g.add_argument("--params", type=Path, help="parameter file (default: Table 5)")
+    g.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
+    g.add_argument("--Ts", type=_positive, default=TS_DEFAULT, help="sample time, s")
+    g.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
+                   help="driver noise in the steering (default: on)")
+    g.set_defaults(func=cmd_generate)
+
+    s = sub.add_parser("simulate", help="noise-free model prediction of an experiment")
+    s.add_argument("exp_dir", type=Path)
+    s.add_argument("--params", type=Path, required=True)
+    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--Ts", type=_positive, help="simulate at this multiple of the data's Ts")
+    s.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("bj", help="Box-Jenkins identification of each trial")
+    b.add_argument("exp_dir", type=Path)
+    b.add_argument("--out", type=Path, required=True)
+    b.set_defaults(func=cmd_bj)
+
+    d = sub.add_parser("demo", help="run the built-in study on synthetic data")
+    d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"))
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (io.InputError, ValueError) as e:
+        print(f"jaxdriver: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
