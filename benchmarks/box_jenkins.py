@@ -33,7 +33,7 @@ U_FAST = 40.0  # m/s, the fast vehicle: scales H_fw (MODEL.md §4)
 # Inputs per trial A1-A14 (Table 2: the number of non-zero forcing amplitudes).
 INPUTS_PER_TRIAL = [1, 1, 1, 1, 2, 3, 3, 1, 1, 1, 1, 2, 3, 3]
 NOISE_FRACTION = 0.15  # share of the steering variance that is noise (VAF ~ 85%)
-DELAY_RANGE = range(0, 40)
+DELAY_RANGE = range(40)
 RESULTS = Path(__file__).parent / "results" / "box_jenkins.json"
 
 
@@ -77,7 +77,7 @@ def random_response(rng) -> tuple[np.ndarray, np.ndarray]:
 
 def synthetic_trial(rng, n_inputs: int):
     """One synthetic trial: (t, delta, forcing, truth) with truth = (B, F, nk, C, D)."""
-    n = int(round(DURATION / TS))
+    n = round(DURATION / TS)
     t = np.arange(n) * TS
     filters = forcing_filters()
     active = list(rng.choice(len(FORCING_INPUTS), size=n_inputs, replace=False))
@@ -143,11 +143,13 @@ def main(argv=None):
     total_s = time.perf_counter() - t_all
 
     print(f"single 3-input fit (75 s window, delays 0-39): {single_s:.2f} s, nk={single['nk']}")
-    print(f"{'trial':>5} {'inputs':>6} {'s':>6} {'nk':>14} {'true nk':>14} {'VAF id':>7} {'VAF val':>7}")
+    print(
+        f"{'trial':>5} {'inputs':>6} {'s':>6} {'nk':>14} {'true nk':>14} {'VAF id':>7} {'VAF val':>7}"
+    )
     for r in rows:
         print(
-            f"{r['trial']:>5} {r['n_inputs']:>6} {r['seconds']:6.2f} {str(r['nk']):>14} "
-            f"{str(r['true_nk']):>14} {r['vaf_id']:7.2f} {r['vaf_val']:7.2f}"
+            f"{r['trial']:>5} {r['n_inputs']:>6} {r['seconds']:6.2f} {r['nk']!s:>14} "
+            f"{r['true_nk']!s:>14} {r['vaf_id']:7.2f} {r['vaf_val']:7.2f}"
         )
     print(f"{len(rows)} trials: {total_s:.2f} s")
 

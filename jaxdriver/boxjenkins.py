@@ -15,14 +15,18 @@ exactly as MATLAB's ``bj(data, [nb nc nd nf nk])``: ``nb`` counts B coefficients
 
 The estimator (numpy/scipy, run once per trial):
 
-1. a consistent start: simplified refined instrumental variables (SRIV, Young) for each
-   ``B_i/F_i`` by backfitting over the inputs, then a noise model from the residual by
-   Hannan-Rissanen (long AR, then an ARMA regression on the AR innovations);
-2. prediction-error refinement by Levenberg-Marquardt with the analytic sensitivity
-   filters (``d eps/d theta`` obtained by filtering, see `_Problem.jacobian`), rejecting
-   any step that puts a root of an ``F_i``, of ``C`` or of ``D`` on or outside the unit
-   circle; ``C`` is reflected into the unit circle at the end (spectrally equivalent);
-3. optionally a search of the integer delays ``nk_i`` minimising the same loss.
+1. consistent starts (`_starts`): SRIV (Young's simplified refined instrumental
+   variables) for each ``B_i/F_i`` by backfitting over the inputs, then rounds of RIV
+   that alternate a Hannan-Rissanen noise model (long AR, then an ARMA regression on
+   its innovations) with IV steps prefiltered by it;
+2. prediction-error refinement by Levenberg-Marquardt from the best few starts, with
+   the analytic sensitivity filters (``d eps/d theta`` obtained by filtering,
+   `_Problem.jacobian`), in a difference (delta-operator) basis that keeps the
+   normal equations solvable at high sampling rates. A step that puts a root of an
+   ``F_i`` on or outside the unit circle is rejected; roots of ``C`` and ``D`` are
+   reflected into it (spectrally equivalent), during the search and at the end;
+3. optionally a search of the integer delays ``nk_i`` minimising the same loss
+   (`_search_delays`).
 
 All filters start from zero state at the first sample; the first ``burn_in`` samples
 (by default the largest lag of the structure) only warm the filters up and are left out
@@ -66,12 +70,10 @@ _LM_MAX_ITER = 100
 _LM_LAMBDA0 = 1e-3
 _LM_LAMBDA_MIN = 1e-12
 _LM_LAMBDA_MAX = 1e8  # a step this short that still does not descend: converged
-_LM_LAMBDA_UP = 10.0
-_LM_LAMBDA_DOWN = 10.0
-# Converged when steps lower the cost by less than this, relative. A cost excess delta
-# means parameters ~sqrt(delta N / n_params) standard errors from the optimum: at
-# N ~ 1e3-1e4 and 10-40 parameters, 1e-7 leaves them within ~0.01 standard error.
-_LM_REL_TOL = 1e-7
+# Converged when steps lower the cost by less than this many innovation variances
+# (cost / samples): a cost excess of delta variances leaves the parameters about
+# sqrt(delta) standard errors (jointly) from the optimum, so ~0.03 here.
+_LM_TOL_SIGMA2 = 1e-3
 # Strict stability: a root of modulus >= this is rejected (steps) or reflected (starts).
 _STABILITY_RADIUS = 1.0
 # Starting polynomials are kept a hair inside the unit circle so that the first
@@ -86,11 +88,17 @@ _N_STARTS = 3
 _AR_ORDER_FLOOR = 20
 _AR_ORDER_FACTOR = 4
 _AR_MAX_FRAC = 10
-# Delay search: after screening every candidate delay of one input by a concentrated
-# (B_i only) BJ loss, this many best candidates (and the two neighbours of the current
-# delay) get a full prediction-error fit; coordinate passes stop when no delay moves.
-_DELAY_FULL_FITS = 3
-_DELAY_MAX_PASSES = 6
+# Delay search (`_search_delays`): after screening every candidate delay of one input,
+# this many best candidates (and the two neighbours of the current delay) get a
+# warm-started prediction-error fit of at most _DELAY_FIT_ITER iterations (enough to
+# rank them; the winner is then refined to convergence); coordinate passes stop when
+# no delay moves.
+_DELAY_FULL_FITS = 2
+_DELAY_FIT_ITER = 30
+_DELAY_MAX_PASSES = 4
+# Tall products in row blocks of at most this many multiply-adds (`_cross`).
+_BLAS_BLOCK_SIZE = 200_000
+_MIN_BLOCK_ROWS = 16
 # Uniform-sampling check in fit_trial (relative to the sample time).
 _SAMPLE_TIME_RTOL = 1e-6
 
@@ -100,39 +108,12 @@ _SAMPLE_TIME_RTOL = 1e-6
 
 
 def _impulse_response(C: jnp.ndarray, D: jnp.ndarray, n: int) -> jnp.ndarray:
-    """First ``n`` samples of the impulse response of ``D(q)/C(q)`` (both monic).
-
-    The first ``max(nc, nd) + 1`` samples come from the direct recurrence; the tail obeys
-    the homogeneous recurrence ``h(k) = -sum_j c_j h(k - j)``, i.e. ``h(p + k) = e_1' A^k s``
-    with the companion matrix ``A`` of ``C`` and the state ``s = [h(p), .., h(p - nc + 1)]``.
-    The rows ``e_1' A^k`` are built by doubling (``R -> [R; R A^m]``), so the response
-    costs ``log2(n)`` matrix products instead of ``n`` sequential steps (PERFORMANCE.md
-    lever 4) and is exact to rounding: no truncation, the whole record is covered.
-    """
-    nc, nd = C.shape[0] - 1, D.shape[0] - 1
-    p = max(nc, nd)
-    dtype = jnp.result_type(C, D, jnp.float64)
-    d_pad = jnp.zeros(p + 1, dtype).at[: nd + 1].set(D)
-    head = []
-    for k in range(min(p + 1, n)):
-        acc = d_pad[k]
-        for j in range(1, min(k, nc) + 1):
-            acc = acc - C[j] * head[k - j]
-        head.append(acc)
-    head = jnp.stack(head)
-    if n <= p + 1 or nc == 0:
-        return jnp.concatenate([head, jnp.zeros(max(n - head.shape[0], 0), dtype)])[:n]
-    companion = jnp.zeros((nc, nc), dtype).at[0, :].set(-C[1:])
-    companion = companion.at[1:, :-1].set(jnp.eye(nc - 1, dtype=dtype))
-    state = head[p - jnp.arange(nc)]  # [h(p), h(p-1), .., h(p-nc+1)]
-    n_tail = n - p  # samples h(p), h(p+1), ..., h(n-1)
-    rows = jnp.eye(nc, dtype=dtype)[:1]  # e_1' A^0
-    power = companion
-    while rows.shape[0] < n_tail:
-        rows = jnp.concatenate([rows, rows @ power], axis=0)
-        power = power @ power
-    tail = rows[:n_tail] @ state
-    return jnp.concatenate([head[:p], tail])
+    """First ``n`` samples of the impulse response of ``D(q)/C(q)``: the whole record,
+    no truncation. By the recurrence itself (`_prewhiten_scan` on a unit impulse): a
+    scan with a carry of ``max(nc, nd)`` numbers, ~0.2 ms for 12,000 samples, and exact
+    to rounding where matrix-power doubling of the companion matrix loses up to all
+    digits once roots of ``C`` cluster near ``z = 1`` (non-normal powers)."""
+    return _prewhiten_scan(C, D, jnp.zeros(n, jnp.result_type(C, D)).at[0].set(1.0))
 
 
 def _prewhiten_fft(C, D, x):
@@ -176,9 +157,10 @@ def prewhiten_filter(C, D, x, *, method: str = "fft"):
     and ``vmap`` through it are cheap.
 
     ``method="fft"`` (default) convolves with the exact length-``N`` impulse response
-    (built by doubling, `_impulse_response`) by FFT: a few matrix products and FFTs, no
-    sequential loop, and ``C, D`` shared by a population are not re-batched under vmap.
-    ``method="scan"`` is the sequential recurrence, kept as a reference.
+    (`_impulse_response`) by FFT: the only sequential loop is on the impulse, which
+    does not depend on ``x``, so it is neither batched under vmap nor differentiated
+    when ``C, D`` are constants. ``method="scan"`` runs the recurrence on ``x`` itself
+    (``lax.scan``), as a reference and for very short signals.
     """
     C = jnp.asarray(C, jnp.float64)
     D = jnp.asarray(D, jnp.float64)
@@ -223,10 +205,11 @@ class BoxJenkinsModel:
     loss: float
 
     def __post_init__(self):
-        as_poly = lambda p: np.array(p, dtype=np.float64).reshape(-1)  # noqa: E731
-        B = tuple(as_poly(b) for b in self.B)
-        F = tuple(as_poly(f) for f in self.F)
-        C, D = as_poly(self.C), as_poly(self.D)
+        B = tuple(_as_poly(b) for b in self.B)
+        F = tuple(_as_poly(f) for f in self.F)
+        C, D = _as_poly(self.C), _as_poly(self.D)
+        if not all(_is_int(k) for k in self.nk):
+            raise ValueError(f"BoxJenkinsModel: delays must be integers, got {self.nk!r}")
         nk = tuple(int(k) for k in self.nk)
         if not (len(B) == len(F) == len(nk) >= 1):
             raise ValueError(
@@ -321,6 +304,11 @@ class BoxJenkinsModel:
 # Validation helpers.
 
 
+def _as_poly(p) -> np.ndarray:
+    """A fresh 1-D float64 copy (the model owns and freezes its arrays)."""
+    return np.array(p, dtype=np.float64).reshape(-1)
+
+
 def _as_signal(name: str, x) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 1:
@@ -365,9 +353,7 @@ def _delay_candidates(nk, n_inputs: int) -> tuple[tuple[int, ...], ...]:
     ``nk=3``: 3 for every input. ``nk=range(0, 30)`` (a ``range``): searched over for every
     input. ``nk=[3, range(0, 30)]``: one entry per input, each an int or an iterable of ints.
     """
-    if _is_int(nk):
-        entries = [nk] * n_inputs
-    elif isinstance(nk, range):
+    if _is_int(nk) or isinstance(nk, range):
         entries = [nk] * n_inputs
     elif _iterable(nk):
         entries = list(nk)
@@ -421,35 +407,75 @@ def _is_stable(poly: np.ndarray) -> bool:
     return _max_root(poly) < _STABILITY_RADIUS
 
 
-def _reflect(poly: np.ndarray, *, max_radius: float = np.inf) -> tuple[np.ndarray, float]:
-    """Reflect roots outside the unit circle to ``1/conj(r)``; cap the radius.
+def _reflect(poly: np.ndarray, *, max_radius: float = np.inf) -> np.ndarray:
+    """Reflect roots outside the unit circle to ``1/conj(r)``, then cap the radius.
 
-    Returns the monic polynomial of the same degree and the spectral factor
-    ``prod |r|^2`` over reflected roots, by which ``|P(e^jw)|^2`` was divided: ``P/P'``
-    is all-pass with that gain, so a reflected ``C`` keeps the noise spectrum when the
-    innovation variance is multiplied by it.
+    Reflection changes ``P`` by an all-pass factor only (``|P(e^jw)|`` up to a constant),
+    so a reflected ``C`` or ``D`` keeps the noise spectrum's shape. Returns a polynomial
+    of the same length, the input object itself when nothing changes.
     """
     poly = np.asarray(poly, dtype=np.float64)
     if poly.size <= 1 or _max_root(poly) < min(1.0, max_radius):
-        return poly, 1.0
-    roots = np.roots(poly)
-    gain = 1.0
-    out = []
-    for r in roots:
+        return poly
+    roots = []
+    for r in np.roots(poly):
         mag = abs(r)
         if mag > 1.0:
-            gain *= mag**2
-            r = r / mag**2  # 1/conj(r) = r / |r|^2
-            mag = 1.0 / mag
+            r, mag = r / mag**2, 1.0 / mag  # 1/conj(r) = r / |r|^2
         if mag > max_radius:
             r = r * (max_radius / mag)
-        out.append(r)
-    new = np.real(np.poly(out))
-    return np.concatenate([new, np.zeros(poly.size - new.size)]), gain
+        roots.append(r)
+    new = np.real(np.poly(roots)) * poly[0]
+    return np.concatenate([new, np.zeros(poly.size - new.size)])
+
+
+def _cross(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A.T @ B`` for tall ``A (n, p)``, ``B (n, q)``, summed over row blocks.
+
+    The blocks are small enough that OpenBLAS runs each product on one thread (it
+    threads a gemm above ``m n k ~ 2.6e5``): threading gains nothing at these sizes and,
+    measured on a loaded 2-core machine, made each tall product and ``lstsq`` 50-100x
+    slower. One call costs ~30% more than a single product on an idle machine.
+    """
+    B2 = B[:, None] if B.ndim == 1 else B
+    rows = max(_MIN_BLOCK_ROWS, _BLAS_BLOCK_SIZE // max(A.shape[1] * B2.shape[1], 1))
+    out = np.zeros((A.shape[1], B2.shape[1]))
+    for r in range(0, A.shape[0], rows):
+        out += A[r : r + rows].T @ B2[r : r + rows]
+    return out[:, 0] if B.ndim == 1 else out
+
+
+def _solve(G: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Minimum-norm solution of the small square system ``G x = g``, rows and columns
+    equilibrated first (regressors of smooth signals differ in scale by decades)."""
+    r = np.sqrt(np.sum(G**2, axis=1))
+    c = np.sqrt(np.sum(G**2, axis=0))
+    r[r == 0.0] = 1.0
+    c[c == 0.0] = 1.0
+    x = np.linalg.lstsq(G / r[:, None] / c, g / r, rcond=None)[0]
+    return x / c
 
 
 def _ls(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.lstsq(A, b, rcond=None)[0]
+    """Least squares ``min |A x - b|`` by the normal equations (`_cross`, `_solve`)."""
+    return _solve(_cross(A, A), _cross(A, b))
+
+
+def _autocorrelation(v: np.ndarray, max_lag: int) -> np.ndarray:
+    """Biased autocorrelation ``r_k = sum_t v(t) v(t - k) / n``, k = 0..max_lag, by FFT."""
+    n = v.shape[0]
+    n_fft = scipy.fft.next_fast_len(n + max_lag + 1, real=True)
+    spectrum = scipy.fft.rfft(v, n_fft)
+    return scipy.fft.irfft(spectrum * np.conj(spectrum), n_fft)[: max_lag + 1] / n
+
+
+def _yule_walker(v: np.ndarray, order: int) -> np.ndarray:
+    """AR polynomial ``[1, a_1, .., a_p]`` of ``v`` by Yule-Walker (Levinson): cheap, and
+    minimum phase by construction."""
+    r = _autocorrelation(v, order)
+    if r[0] == 0.0:
+        return np.r_[1.0, np.zeros(order)]
+    return np.r_[1.0, -scipy.linalg.solve_toeplitz(r[:order], r[1 : order + 1])]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -494,6 +520,24 @@ class _Problem:
     def admissible(self, theta) -> bool:
         _, F, C, D = self.unpack(theta)
         return all(_is_stable(p) for p in (*F, C, D))
+
+    def project(self, theta):
+        """The admissible point equivalent to ``theta``, or None if an ``F_i`` is unstable.
+
+        A root of ``C`` or ``D`` outside the unit circle is reflected to ``1/conj(r)``:
+        that changes ``C/D`` by an all-pass factor only, so the noise spectrum keeps its
+        shape (MATLAB reflects ``C`` the same way). A root of ``F_i`` outside would change
+        the deterministic response, so such a point is rejected.
+        """
+        B, F, C, D = self.unpack(theta)
+        if not all(_is_stable(f) for f in F):
+            return None
+        C2, D2 = _reflect(C), _reflect(D)
+        if not (_is_stable(C2) and _is_stable(D2)):
+            return None  # a root on the circle itself
+        if C2 is C and D2 is D:
+            return theta
+        return self.pack(B, F, C2, D2)
 
     def residuals(self, theta):
         """``eps = D/C v``, ``v = y - sum_i w_i``, ``w_i = B_i/F_i u_i(. - nk_i)``."""
@@ -562,17 +606,22 @@ class _Problem:
 
 
 def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _LM_MAX_ITER):
-    """Minimise ``sum eps^2`` from an admissible ``theta``; inadmissible steps are rejected.
+    """Minimise ``sum eps^2`` from an admissible ``theta``.
 
-    The Gauss-Newton matrix is column-normalised and solved by a symmetric eigen-
-    decomposition, so one factorisation serves every damping tried in an iteration
-    (an SVD of the Jacobian costs ~100x more here, for accuracy the cost check makes
-    unnecessary). Stops when two successive accepted steps each lower the cost by less
-    than ``_LM_REL_TOL`` (relative), or when no damping gives a descent step.
+    A step that puts a root of an ``F_i`` on or outside the unit circle is rejected (more
+    damping); roots of ``C`` or ``D`` outside are reflected inside (`_Problem.project`).
+
+    Steps are computed in the difference basis (`_Problem.jacobian`) with the columns
+    normalised; one symmetric eigendecomposition of the Gauss-Newton matrix serves every
+    damping tried in an iteration (an SVD of the Jacobian costs ~100x more here). The
+    damping follows the gain ratio (Nielsen's rule). Converged when two successive
+    accepted steps each lower the cost by less than ``_LM_TOL_SIGMA2`` innovation
+    variances, or when no damping gives an admissible descent step.
     """
     eps, w, v = problem.residuals(theta)
     cost = problem.cost(eps)
-    lam = _LM_LAMBDA0
+    n_cost = problem.y.shape[0] - problem.burn_in
+    lam, nu = _LM_LAMBDA0, 2.0
     small_steps = 0
     for _ in range(max_iter):
         J = problem.jacobian(theta, eps, w, v)
@@ -580,24 +629,30 @@ def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _
         scale = np.sqrt(np.einsum("ij,ij->j", J, J))
         scale[scale == 0.0] = 1.0
         Js = J / scale
-        evals, evecs = np.linalg.eigh(Js.T @ Js)
+        G = _cross(Js, np.column_stack([Js, e]))
+        evals, evecs = np.linalg.eigh(G[:, :-1])
         evals = np.maximum(evals, 0.0)
-        g = evecs.T @ (Js.T @ e)
+        g = evecs.T @ G[:, -1]
         accepted = False
         while lam <= _LM_LAMBDA_MAX:
-            trial = theta - problem.basis @ ((evecs @ (g / (evals + lam))) / scale)
-            if problem.admissible(trial):
+            trial = problem.project(theta - problem.basis @ ((evecs @ (g / (evals + lam))) / scale))
+            if trial is not None:
                 eps_t, w_t, v_t = problem.residuals(trial)
                 cost_t = problem.cost(eps_t)
+                predicted = float(np.sum(g**2 * (evals + 2 * lam) / (evals + lam) ** 2))
                 if cost_t < cost:
+                    rho = (cost - cost_t) / max(predicted, np.finfo(float).tiny)
+                    lam = max(lam * max(1 / 3, 1 - (2 * rho - 1) ** 3), _LM_LAMBDA_MIN)
+                    nu = 2.0
                     accepted = True
                     break
-            lam *= _LM_LAMBDA_UP
+            lam *= nu
+            nu *= 2.0
         if not accepted:
             break
-        small_steps = small_steps + 1 if cost - cost_t <= _LM_REL_TOL * cost else 0
+        decrease = cost - cost_t
         theta, eps, w, v, cost = trial, eps_t, w_t, v_t, cost_t
-        lam = max(lam / _LM_LAMBDA_DOWN, _LM_LAMBDA_MIN)
+        small_steps = small_steps + 1 if decrease <= _LM_TOL_SIGMA2 * cost / n_cost else 0
         if small_steps >= 2:
             break
     return theta, cost
@@ -629,35 +684,31 @@ def _riv_step(partial, us, w, F, C, D, nb, nf, start):
         zeta = np.concatenate([_lagged(uf, range(nb, nb + nf), start), phi[:, nf:]], 1)
     else:
         zeta = np.concatenate([-_lagged(filtered[2], range(1, nf + 1), start), phi[:, nf:]], 1)
-    theta = _ls(zeta.T @ phi, zeta.T @ yf[start:])
-    F_new = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_START_RADIUS)[0]
+    theta = _solve(_cross(zeta, phi), _cross(zeta, yf[start:]))
+    F_new = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_START_RADIUS)
     return theta[nf:], F_new
 
 
 def _noise_start(v, nc, nd, start):
-    """Hannan-Rissanen ARMA start of ``D v = C e`` from the deterministic residual ``v``."""
+    """Hannan-Rissanen ARMA start of ``D v = C e`` from the deterministic residual ``v``:
+    a long AR (Yule-Walker) gives innovations ``e_hat``; then ``v - e_hat`` is regressed
+    on past ``v`` and past ``e_hat``. Both polynomials are returned stabilised."""
     one = np.ones(1)
     if nc == 0 and nd == 0:
         return one, one
-    n_eff = v.shape[0] - start
+    v = v[start:]
     if nc == 0:
-        d = _ls(-_lagged(v, range(1, nd + 1), start), v[start:])
-        return one, _reflect(np.r_[1.0, d], max_radius=_MAX_START_RADIUS)[0]
+        return one, _reflect(_yule_walker(v, nd), max_radius=_MAX_START_RADIUS)
     order = max(_AR_ORDER_FLOOR, _AR_ORDER_FACTOR * (nc + nd))
-    order = max(min(order, n_eff // _AR_MAX_FRAC), nc + nd)
-    a = _ls(-_lagged(v, range(1, order + 1), start), v[start:])
-    e_hat = lfilter(np.r_[1.0, a], [1.0], v)  # innovations of the long AR
-    s2 = start + order  # the AR innovations are reliable from here on
-    regs = [_lagged(e_hat, range(1, nc + 1), s2)]
+    order = max(min(order, v.shape[0] // _AR_MAX_FRAC), nc + nd)
+    e_hat = lfilter(_yule_walker(v, order), [1.0], v)  # innovations of the long AR
+    regs = [_lagged(e_hat, range(1, nc + 1), order)]
     if nd:
-        regs.insert(0, -_lagged(v, range(1, nd + 1), s2))
-    theta = _ls(np.concatenate(regs, axis=1), v[s2:] - e_hat[s2:])
+        regs.insert(0, -_lagged(v, range(1, nd + 1), order))
+    theta = _ls(np.concatenate(regs, axis=1), v[order:] - e_hat[order:])
     D = np.r_[1.0, theta[:nd]]
     C = np.r_[1.0, theta[nd:]]
-    return (
-        _reflect(C, max_radius=_MAX_START_RADIUS)[0],
-        _reflect(D, max_radius=_MAX_START_RADIUS)[0],
-    )
+    return _reflect(C, max_radius=_MAX_START_RADIUS), _reflect(D, max_radius=_MAX_START_RADIUS)
 
 
 def _starts(problem: _Problem) -> list[np.ndarray]:
@@ -692,6 +743,10 @@ def _starts(problem: _Problem) -> list[np.ndarray]:
             aux = w[i] if np.any(B[i]) else None
             B[i], F[i] = _riv_step(partial, problem.us[i], aux, F[i], C, D, s.nb[i], s.nf[i], t0)
             w[i] = lfilter(B[i], F[i], problem.us[i])
+    if not candidates:  # cannot happen with stabilised starts; a safe fallback regardless
+        B = [np.zeros(nb) for nb in s.nb]
+        F = [np.ones(1 + nf) for nf in s.nf]
+        candidates.append((np.inf, problem.pack(B, F, np.ones(1 + s.nc), np.ones(1 + s.nd))))
     candidates.sort(key=lambda c: c[0])
     return [theta for _, theta in candidates]
 
@@ -708,14 +763,16 @@ class _Fit:
     problem: _Problem
 
 
-def _fit_fixed(y, U, s: _Structure, nk, burn_in, theta0=None, max_iter=_LM_MAX_ITER) -> _Fit:
+def _fit_fixed(
+    y, U, s: _Structure, nk, burn_in, theta0=None, max_iter=_LM_MAX_ITER, n_starts=_N_STARTS
+) -> _Fit:
     """Prediction-error fit at fixed delays: Levenberg-Marquardt from ``theta0`` if given
-    (a warm start), else from the best few `_starts`, keeping the lowest cost."""
+    (a warm start), else from the best ``n_starts`` of `_starts`, keeping the lowest cost."""
     problem = _Problem(y, U, s, nk, burn_in)
     if theta0 is not None and problem.admissible(theta0):
         starts = [theta0]
     else:
-        starts = _starts(problem)[:_N_STARTS]
+        starts = _starts(problem)[:n_starts]
     best = None
     for start in starts:
         theta, cost = _levenberg_marquardt(problem, start, max_iter)
@@ -725,16 +782,16 @@ def _fit_fixed(y, U, s: _Structure, nk, burn_in, theta0=None, max_iter=_LM_MAX_I
 
 
 def _finish(fit: _Fit) -> BoxJenkinsModel:
-    """Reflect C into the unit circle (spectrally equivalent) and report the loss."""
+    """The model of a fit, ``C`` (and ``D``) reflected into the unit circle.
+
+    The search already keeps every root inside (`_Problem.project`), so this only
+    guards the result; should it change anything, the loss is recomputed.
+    """
     problem = fit.problem
-    B, F, C, D = problem.unpack(fit.theta)
-    C_min, _ = _reflect(C)
-    theta, cost = fit.theta, fit.cost
-    if C_min is not C:
-        # Rejected steps keep C inside already; this only guards a start left on the circle.
-        theta = problem.pack(B, F, C_min, D)
-        cost = problem.cost(problem.residuals(theta)[0])
-        B, F, C, D = problem.unpack(theta)
+    theta = problem.project(fit.theta)
+    theta = fit.theta if theta is None else theta
+    cost = fit.cost if theta is fit.theta else problem.cost(problem.residuals(theta)[0])
+    B, F, C, D = problem.unpack(theta)
     n_cost = problem.y.shape[0] - problem.burn_in
     return BoxJenkinsModel(
         B=tuple(B),
@@ -770,36 +827,44 @@ def _screen_delays(fit: _Fit, i: int, candidates: Sequence[int]):
     return np.array(costs), params
 
 
+def _difference_lags(x: np.ndarray, first: int, count: int, start: int) -> np.ndarray:
+    """The lags ``first .. first + count - 1`` of ``x`` in the difference basis of
+    `_Problem.jacobian` (same span, far better conditioned for smooth signals)."""
+    diffs = [x]
+    for _ in range(count - 1):
+        diffs.append(np.diff(diffs[-1], prepend=0.0))
+    return np.stack(
+        [_lagged(diffs[j], [first + count - 1 - j], start)[:, 0] for j in range(count)], axis=1
+    )
+
+
 def _arx_delays(y, U, s: _Structure, candidates, burn_in) -> list[int]:
     """Initial delays: coordinate search of an ARX(max nf, nb) loss (as MATLAB delayest).
 
-    For input ``i`` the other regressors are projected out once (QR), so each candidate
-    delay costs one ``nb``-column least-squares problem.
+    Normal equations in the difference basis; for input ``i`` the products with the
+    other regressors are formed once, so each candidate delay adds ``nb`` columns.
     """
     m = U.shape[1]
     na = max(max(s.nf), 1)
-    ylags = -_lagged(y, range(1, na + 1), burn_in)
     target = y[burn_in:]
+    ylags = _difference_lags(y, 1, na, burn_in)
     nk = [c[len(c) // 2] for c in candidates]
     for _ in range(2):
         for i in range(m):
             cands = candidates[i]
             if len(cands) == 1:
                 continue
-            others = [_lagged(U[:, j], range(nk[j], nk[j] + s.nb[j]), burn_in) for j in range(m)]
-            Q = scipy.linalg.qr(
-                np.concatenate([ylags, *(others[j] for j in range(m) if j != i)], axis=1),
-                mode="economic",
-                check_finite=False,
-            )[0]
-            r = target - Q @ (Q.T @ target)
-            lags = _lagged(U[:, i], range(cands[0], cands[-1] + s.nb[i]), burn_in)
-            lags = lags - Q @ (Q.T @ lags)
+            others = [_difference_lags(U[:, j], nk[j], s.nb[j], burn_in) for j in range(m)]
+            fixed = np.concatenate([ylags, *(others[j] for j in range(m) if j != i)], axis=1)
+            G_ff, g_f = _cross(fixed, fixed), _cross(fixed, target)
             costs = []
             for k in cands:
-                X = lags[:, k - cands[0] : k - cands[0] + s.nb[i]]
-                res = r - X @ _ls(X, r)
-                costs.append(float(res @ res))
+                X = _difference_lags(U[:, i], k, s.nb[i], burn_in)
+                G_fx = _cross(fixed, X)
+                G = np.block([[G_ff, G_fx], [G_fx.T, _cross(X, X)]])
+                g = np.concatenate([g_f, _cross(X, target)])
+                theta = _solve(G, g)
+                costs.append(float(target @ target - 2 * theta @ g + theta @ G @ theta))
             nk[i] = cands[int(np.argmin(costs))]
     return nk
 
@@ -836,7 +901,7 @@ def _search_delays(y, U, s: _Structure, candidates, burn_in) -> _Fit:
                 B_try, F_try = list(B), list(F)
                 B_try[i], F_try[i] = params[j]
                 theta0 = current.problem.pack(B_try, F_try, C, D)
-                fits[trial_nk] = _fit_fixed(y, U, s, trial_nk, burn_in, theta0)
+                fits[trial_nk] = _fit_fixed(y, U, s, trial_nk, burn_in, theta0, _DELAY_FIT_ITER)
             others = current.nk[:i] + current.nk[i + 1 :]
             best = min(
                 (f for t, f in fits.items() if t[:i] + t[i + 1 :] == others),
@@ -846,10 +911,11 @@ def _search_delays(y, U, s: _Structure, candidates, burn_in) -> _Fit:
                 current, moved = best, True
         if not moved:
             break
-    # Fresh starts at the chosen delays guard against a warm start that settled in a
-    # poorer local minimum of the parameters.
-    fresh = _fit_fixed(y, U, s, current.nk, burn_in)
-    return fresh if fresh.cost < current.cost else current
+    # Refine the winner to convergence; a fresh start at the chosen delays guards
+    # against a warm-start chain that settled in a poorer local minimum.
+    refined = _fit_fixed(y, U, s, current.nk, burn_in, current.theta)
+    fresh = _fit_fixed(y, U, s, current.nk, burn_in, n_starts=1)
+    return min(refined, fresh, key=lambda f: f.cost)
 
 
 def fit_box_jenkins(
@@ -951,13 +1017,13 @@ def fit_trial(
     forcing: Mapping[str, np.ndarray],
     *,
     order: int = 5,
-    nk_range: range = range(0, 40),
+    nk_range: range = range(40),
 ) -> tuple[BoxJenkinsModel, dict]:
     """Box-Jenkins fit of one trial (paper §4.1, MODEL.md §10), orders ``order``.
 
     ``delta`` (steering angle) is modelled from the trial's non-zero forcing inputs among
-    ``f_t, f_v, f_w`` (in that order; missing or identically zero ones are left out, other
-    keys ignored) with ``nb = nf = nc = nd = order`` and each delay searched over
+    ``f_t, f_v, f_w`` (in that order; missing, ``None`` or identically zero ones are left
+    out, other keys ignored) with ``nb = nf = nc = nd = order`` and each delay searched over
     ``nk_range`` (samples).
 
     The cost covers the identification window ``ID_WINDOW`` (15-90 s) only. The samples
@@ -987,10 +1053,15 @@ def fit_trial(
     if not _is_int(order) or order < 1:
         raise ValueError(f"fit_trial: order must be an int >= 1, got {order!r}")
     if not isinstance(forcing, Mapping):
-        raise ValueError("fit_trial: forcing must be a dict of named input signals")
+        raise TypeError("fit_trial: forcing must be a dict of named input signals")
+    delays = list(nk_range) if _iterable(nk_range) else None
+    if not delays or not all(_is_int(k) and k >= 0 for k in delays):
+        raise ValueError(
+            f"fit_trial: nk_range must be a non-empty range of delays >= 0, got {nk_range!r}"
+        )
     names, columns = [], []
     for name in FORCING_INPUTS:
-        if name not in forcing:
+        if forcing.get(name) is None:
             continue
         sig = _as_signal(name, forcing[name])
         if sig.shape[0] != t.shape[0]:
@@ -1003,11 +1074,13 @@ def fit_trial(
     U = np.stack(columns, axis=1)
     id_mask = window_mask(t, ID_WINDOW)
     if not np.any(id_mask):
-        raise ValueError(f"fit_trial: the record does not cover the identification window {ID_WINDOW}")
+        raise ValueError(
+            f"fit_trial: the record does not cover the identification window {ID_WINDOW}"
+        )
     id_idx = np.flatnonzero(id_mask)
     start, stop = int(id_idx[0]), int(id_idx[-1]) + 1
     structure = _Structure((order,) * len(names), (order,) * len(names), order, order)
-    burn_in = max(start, structure.max_lag([max(nk_range, default=0)] * len(names)))
+    burn_in = max(start, structure.max_lag([max(delays)] * len(names)))
     model = fit_box_jenkins_delays(
         delta[:stop],
         U[:stop],
@@ -1015,7 +1088,7 @@ def fit_trial(
         nc=order,
         nd=order,
         nf=order,
-        nk_range=nk_range,
+        nk_range=[delays] * len(names),
         burn_in=burn_in,
     )
     sim = model.simulate(U)

@@ -129,7 +129,8 @@ def cmd_bj(args) -> None:
     files["summary.json"] = io.json_text(summary)
     io.write_files(args.out, files)
     for name, e in summary["trials"].items():
-        print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {e['vaf_val']:6.2f} %")
+        val = "   n/a" if e.get("vaf_val") is None else f"{e['vaf_val']:6.2f}"
+        print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {val} %")
 
 
 def cmd_demo(args) -> None:

@@ -119,6 +119,11 @@ class DriverParams(NamedTuple):
     w_nm: jnp.ndarray
     z_nm: jnp.ndarray
 
+    def replace(self, **values) -> DriverParams:
+        """A copy with some values changed, kept float64 (a weakly typed Python float
+        would make jit compile the prediction again)."""
+        return self._replace(**{k: jnp.asarray(v, dtype=jnp.float64) for k, v in values.items()})
+
     @classmethod
     def make(cls, **values) -> DriverParams:
         missing = set(PARAM_NAMES) - set(values)

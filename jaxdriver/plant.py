@@ -61,11 +61,18 @@ SIG_Y, SIG_PSI, SIG_A, SIG_W = range(4)
 LQR_PLANT_STATES = np.r_[0:6, 10:26]
 
 _FRAC_EPS = 1e-9  # tolerance for reading T/Ts as an integer when sizing arrays
+_SNAP = 1e-9  # samples: a delay this close to an integer is on the grid
 
 
 def split_delay(d):
-    """``d = i + f`` samples, ``0 <= f < 1`` (MODEL.md §9)."""
-    i = jnp.floor(d)
+    """``d = i + f`` samples, ``0 <= f < 1`` (MODEL.md §9).
+
+    A value within rounding of an integer counts as that integer (``f = 0``): ``0.55 /
+    0.01`` is not exactly 55 in floating point, and a grid value should sit at the
+    start of its cell whatever the rounding. The model is continuous, so the choice
+    changes nothing but which one-sided derivative the gradient is at a grid point.
+    """
+    i = jnp.floor(d + _SNAP)
     return i.astype(jnp.int32), d - i
 
 

@@ -494,3 +494,11 @@ def _bounds_covering(table: dict, experiment: Experiment) -> dict:
             lo, hi = bounds[name]
             bounds[name] = (min(lo, value), max(hi, value))
     return bounds
+
+
+def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
+                       batch_size: int = 8) -> dict[str, Prediction]:
+    """``predict_experiment`` for a population: each field of ``params`` has a leading
+    population axis. Members run ``batch_size`` at a time (vmapped within a batch) to
+    bound memory."""
+    return jax.lax.map(lambda q: predict_experiment(q, prepared), params, batch_size=batch_size)

@@ -1,0 +1,182 @@
+"""Forward-model benchmark (issue 2): the 14-trial noise-free prediction at Ts = 0.01
+with the Table 5 parameters, side by side in one run:
+
+  (a) a straightforward scipy baseline: dense augmented plant, scipy DARE, dlsim
+      (tests/dense_reference.py);
+  (b) jaxdriver, one parameter set;
+  (c) jaxdriver, per member of a vmapped population of 100;
+  (d) jaxdriver value_and_grad of a scalar loss, per member of the population.
+
+Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
+trials and the population for a smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+import dense_reference as ref  # noqa: E402
+
+import jaxdriver  # noqa: E402, F401
+from jaxdriver.experiment import (  # noqa: E402
+    SEARCH_BOUNDS,
+    TABLE5,
+    TRIALS,
+    DriverParams,
+    Experiment,
+    TrialData,
+    params_for_vehicle,
+)
+from jaxdriver.forcing import generate_forcing  # noqa: E402
+from jaxdriver.simulate import (  # noqa: E402
+    params_by_vehicle,
+    predict_experiment,
+    predict_population,
+    prepare,
+)
+
+
+def timed(fn, repeat=1):
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def experiment(duration, Ts, seed=0):
+    n = round(duration / Ts)
+    key = jax.random.PRNGKey(seed)
+    trials = {}
+    for i, (name, spec) in enumerate(TRIALS.items()):
+        f = generate_forcing(jax.random.fold_in(key, i), spec, n, Ts)
+        trials[name] = TrialData(spec, *(np.asarray(x) for x in (f.f_t, f.f_v, f.f_w, f.f_v_dot)))
+    return Experiment(Ts, trials)
+
+
+def population(size, seed=0):
+    """Table 5 perturbed within the search box, per vehicle."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for v in ("fast", "slow"):
+        base = params_for_vehicle(TABLE5, v)
+        vals = {}
+        for k, x in base.items():
+            lo, hi = SEARCH_BOUNDS[k]
+            vals[k] = np.clip(x * np.exp(0.1 * rng.normal(size=size)), lo, hi)
+            if k == "T_t":
+                vals[k] = np.clip(x + 0.05 * rng.normal(size=size), lo, hi)
+        out[v] = DriverParams.make(**vals)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--batch", type=int, default=4, help="members vmapped at a time")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
+    args = ap.parse_args()
+    Ts = 0.01
+    duration = 20.0 if args.quick else 120.0
+    pop_size = 8 if args.quick else 100
+    exp = experiment(duration, Ts)
+    print(f"14 trials x {duration:g} s at Ts={Ts}; population {pop_size}; "
+          f"{jax.device_count()} JAX device(s)", flush=True)
+
+    # (a) baseline
+    t0 = time.perf_counter()
+    ref_delta = {}
+    for name, trial in exp.trials.items():
+        spec = trial.spec
+        signals = {"f_t": trial.f_t, "f_v": trial.f_v, "f_v_dot": trial.f_v_dot,
+                   "f_w": trial.f_w}
+        veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r", "I",
+                                                     "G", "U")}
+        ref_delta[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
+                                        spec.W_t, spec.W_v, spec.W_w, spec.preview, signals, Ts)
+    t_a = time.perf_counter() - t0
+    print(f"(a) scipy baseline: {t_a:.2f} s", flush=True)
+
+    prepared = prepare(exp)
+    single = params_by_vehicle(TABLE5, prepared.vehicles)
+    f_b = jax.jit(predict_experiment)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_b(single, prepared))
+    compile_b = time.perf_counter() - t0
+    t_b, out_b = timed(lambda: f_b(single, prepared), repeat=3)
+    err = max(np.abs(np.asarray(out_b[n].delta) - ref_delta[n]).max() / np.abs(ref_delta[n]).max()
+              for n in exp.trials)
+    print(f"(b) jaxdriver single: {t_b:.3f} s (compile {compile_b:.1f} s); max rel. diff to "
+          f"baseline {err:.1e}", flush=True)
+
+    pop = population(pop_size)
+    f_c = jax.jit(lambda q, e: predict_population(q, e, batch_size=args.batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_c(pop, prepared))
+    compile_c = time.perf_counter() - t0
+    t_c, _ = timed(lambda: f_c(pop, prepared))
+    print(f"(c) population: {t_c:.2f} s total, {t_c / pop_size * 1e3:.1f} ms per member", flush=True)
+
+    weights = {n: jnp.asarray(np.random.default_rng(1).normal(size=t.n_samples))
+               for n, t in exp.trials.items()}
+
+    def loss(q):
+        preds = predict_experiment(q, prepared)
+        return sum(jnp.mean(weights[n] * preds[n].delta) for n in preds)
+
+    vg = jax.value_and_grad(loss)
+    f_d = jax.jit(lambda q: jax.lax.map(vg, q, batch_size=args.batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_d(pop))
+    compile_d = time.perf_counter() - t0
+    t_d, _ = timed(lambda: f_d(pop))
+    print(f"(d) value_and_grad: {t_d:.2f} s total, {t_d / pop_size * 1e3:.1f} ms per member",
+          flush=True)
+
+    result = {
+        "config": {"Ts": Ts, "duration_s": duration, "trials": 14, "population": pop_size,
+                   "batch_size": args.batch, "devices": jax.device_count(),
+                   "machine": platform.processor() or platform.machine(),
+                   "jax": jax.__version__},
+        "a_scipy_baseline_s": t_a,
+        "b_single_s": t_b,
+        "b_compile_s": compile_b,
+        "b_max_rel_diff_to_baseline": err,
+        "c_population_total_s": t_c,
+        "c_per_member_s": t_c / pop_size,
+        "c_compile_s": compile_c,
+        "d_value_and_grad_total_s": t_d,
+        "d_per_member_s": t_d / pop_size,
+        "d_compile_s": compile_d,
+        "ratio_a_over_b": t_a / t_b,
+        "ratio_a_over_c": t_a / (t_c / pop_size),
+        "ratio_d_over_c": t_d / t_c,
+    }
+    print()
+    print(f"{'':32s}{'seconds':>10s}{'a / x':>10s}")
+    for label, t in (("(a) scipy baseline", t_a), ("(b) jaxdriver, one set", t_b),
+                     ("(c) population, per member", t_c / pop_size),
+                     ("(d) value_and_grad, per member", t_d / pop_size)):
+        print(f"{label:32s}{t:10.3f}{t_a / t:10.1f}")
+    print(f"(d) / (c) = {t_d / t_c:.2f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""Shared test fixtures: trials, parameter sets, forcing, and the jaxdriver objects."""
+
+import dataclasses
+import functools
+
+import dense_reference as ref
+import jax
+import numpy as np
+
+import jaxdriver  # noqa: F401  (float64)
+from jaxdriver.experiment import TABLE5, TRIALS, DriverParams, params_for_vehicle
+from jaxdriver.plant import Conditions, TrialKind
+from jaxdriver.simulate import noise_rms, predict, trial_signals
+
+TS = 0.01
+
+# A second on-grid parameter set: visual delay longer than vestibular (the other lag
+# line), shorter preview, other target shift and gains.
+OTHER = {
+    "q_delta": {"fast": 0.3, "slow": 0.05},
+    "V_a": 0.8,
+    "V_w": 0.05,
+    "V_p": 0.6,
+    "W": 0.5,
+    "tau_vi": 0.25,
+    "tau_ve": 0.12,
+    "T_t": {"fast": 0.0, "slow": -0.3},
+    "T_p": 0.5,
+    "w_nm": 15.0,
+    "z_nm": 0.4,
+}
+
+predict_jit = jax.jit(predict, static_argnums=(3, 4))
+noise_rms_jit = jax.jit(noise_rms, static_argnums=(2, 3))
+
+
+def resolved(table, trial):
+    return params_for_vehicle(table, TRIALS[trial].vehicle_name)
+
+
+@functools.lru_cache(maxsize=None)
+def forcing(trial: str, n: int, seed: int = 0) -> dict:
+    spec = TRIALS[trial]
+    rng = np.random.default_rng(seed)
+    return ref.generate_forcing(rng, spec.W_t, spec.W_v, spec.W_w, spec.vehicle.U, n, TS)
+
+
+def setup(trial: str, n: int, table=TABLE5, seed: int = 0, bounds=None):
+    """(params, conditions, signals, kind) of a trial, as jaxdriver takes them."""
+    spec = TRIALS[trial]
+    s = forcing(trial, n, seed)
+    cond = Conditions.of(spec)
+    sig = trial_signals(cond, s["f_t"], s["f_v"], s["f_v_dot"], s["f_w"], TS)
+    p = DriverParams.make(**resolved(table, trial))
+    return p, cond, sig, TrialKind.of(spec, TS, bounds)
+
+
+def reference_args(trial: str, table=TABLE5):
+    spec = TRIALS[trial]
+    veh = dataclasses.asdict(spec.vehicle)
+    return resolved(table, trial), veh, spec.W_t, spec.W_v, spec.W_w, spec.preview

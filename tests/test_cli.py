@@ -1,0 +1,148 @@
+"""The command line: a small generate + simulate round trip, and every bad-input case
+giving one line naming the file, exit status 2 and nothing written."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxdriver.cli import main
+from jaxdriver.experiment import TABLE5
+
+
+@pytest.fixture(scope="module")
+def experiment_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp") / "exp"
+    assert main(["generate", str(out), "--trials", "A10", "--duration", "3", "--seed", "1"]) == 0
+    return out
+
+
+@pytest.fixture
+def params_file(tmp_path):
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(TABLE5))
+    return path
+
+
+def test_generate_writes_an_experiment_directory(experiment_dir):
+    meta = json.loads((experiment_dir / "experiment.json").read_text())
+    assert meta["Ts"] == 0.01
+    assert meta["trials"]["A10"] == {"file": "A10.csv", "vehicle": "slow", "preview": False,
+                                     "W_t": 0.0, "W_v": 1.58, "W_w": 0.0}
+    data = np.genfromtxt(experiment_dir / "A10.csv", delimiter=",", names=True)
+    assert data.dtype.names == ("t", "f_t", "f_v", "f_w", "f_v_dot", "delta")
+    assert len(data) == 300 and np.all(data["f_t"] == 0) and np.std(data["delta"]) > 0
+
+
+def test_simulate_round_trip(experiment_dir, params_file, tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate", str(experiment_dir), "--params", str(params_file),
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    data = np.genfromtxt(out / "A10.csv", delimiter=",", names=True)
+    assert data.dtype.names == ("t", "delta_sim") and len(data) == 300
+    # Noise-free prediction of noisy synthetic data: most, not all, of the variance.
+    assert 20 < summary["trials"]["A10"]["vaf"] < 100
+    assert "A10" in capsys.readouterr().out
+
+
+def test_noise_free_generation_is_reproduced_by_simulate(tmp_path, params_file):
+    exp = tmp_path / "clean"
+    assert main(["generate", str(exp), "--trials", "A10", "--duration", "3", "--no-noise"]) == 0
+    assert main(["simulate", str(exp), "--params", str(params_file), "--out",
+                 str(tmp_path / "s")]) == 0
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["trials"]["A10"]["vaf"] > 100 - 1e-9
+
+
+def copy_experiment(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def edit_csv(path, fn):
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(fn(lines)) + "\n")
+
+
+def set_json(path, fn):
+    obj = json.loads(path.read_text())
+    fn(obj)
+    path.write_text(json.dumps(obj))
+
+
+def break_param(key, value):
+    def fn(tmp_path, exp, params):
+        set_json(params, lambda p: p.__setitem__(key, value))
+        return exp, params
+    return fn
+
+
+CASES = {
+    "missing experiment file": (lambda t, e, p: ((e / "experiment.json").unlink(), (e, p))[1],
+                                "experiment.json: file not found"),
+    "missing trial file": (lambda t, e, p: ((e / "A10.csv").unlink(), (e, p))[1],
+                           "A10.csv: file not found"),
+    "missing column": (lambda t, e, p: (edit_csv(e / "A10.csv", lambda ls: [
+        ",".join(x.split(",")[:3]) for x in ls]), (e, p))[1], "A10.csv: missing column(s) f_w"),
+    "nan": (lambda t, e, p: (edit_csv(e / "A10.csv", lambda ls: ls[:5] + [
+        ls[5].replace(ls[5].split(",")[2], "nan", 1)] + ls[6:]), (e, p))[1],
+            "A10.csv: line 6, column f_v: nan (NaN or inf)"),
+    "inf": (lambda t, e, p: (edit_csv(e / "A10.csv", lambda ls: ls[:7] + [
+        ls[7].replace(ls[7].split(",")[2], "inf", 1)] + ls[8:]), (e, p))[1],
+            "A10.csv: line 8, column f_v: inf (NaN or inf)"),
+    "non-uniform time": (lambda t, e, p: (edit_csv(e / "A10.csv", lambda ls: ls[:10] + [
+        "0.0915" + ls[10][ls[10].index(","):]] + ls[11:]), (e, p))[1],
+                         "A10.csv: time is not uniform at Ts=0.01"),
+    "unknown vehicle": (lambda t, e, p: (set_json(e / "experiment.json", lambda m: m["trials"][
+        "A10"].__setitem__("vehicle", "tractor")), (e, p))[1],
+                        "experiment.json: trial A10: unknown vehicle 'tractor'"),
+    "malformed experiment json": (lambda t, e, p: ((e / "experiment.json").write_text(
+        '{"Ts": 0.01,'), (e, p))[1], "experiment.json: malformed JSON"),
+    "malformed params json": (lambda t, e, p: (p.write_text("{oops"), (e, p))[1],
+                              "p.json: malformed JSON"),
+    "parameter out of range": (break_param("z_nm", -0.5),
+                               "p.json: parameter z_nm=-0.5 is outside its physical range"),
+    "per-vehicle value out of range": (break_param("q_delta", {"fast": 0.1, "slow": -1}),
+                                       "p.json: parameter q_delta (slow)=-1 is outside"),
+    "missing parameter": (lambda t, e, p: (set_json(p, lambda d: d.pop("W")), (e, p))[1],
+                          "p.json: missing parameter(s) W"),
+    "parameter not a number": (break_param("V_a", "big"),
+                               "p.json: parameter V_a must be a finite number"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_one_clear_line(case, experiment_dir, params_file, tmp_path, capsys):
+    exp = copy_experiment(experiment_dir, tmp_path / "exp")
+    breaker, expected = CASES[case]
+    exp, params = breaker(tmp_path, exp, params_file)
+    out = tmp_path / "out"
+    code = main(["simulate", str(exp), "--params", str(params), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and expected in err[0] and "Traceback" not in err[0], err
+    assert not out.exists()
+
+
+def test_unknown_trial_and_bad_duration_for_generate(tmp_path, capsys):
+    assert main(["generate", str(tmp_path / "g"), "--trials", "A99"]) == 2
+    assert "unknown trial(s) A99" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
+    with pytest.raises(SystemExit) as e:
+        main(["generate", str(tmp_path / "g"), "--duration", "-1"])
+    assert e.value.code == 2
+
+
+def test_exit_status_from_the_console_script(tmp_path):
+    missing = tmp_path / "nothing"
+    r = subprocess.run([sys.executable, "-m", "jaxdriver.cli", "simulate", str(missing),
+                        "--params", str(missing / "p.json"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"jaxdriver: error: {missing}: not a directory"
+    assert not Path(tmp_path / "o").exists()

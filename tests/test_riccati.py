@@ -1,0 +1,126 @@
+"""The SDA Riccati solver against scipy and python-control, invariants, the implicit
+adjoint against finite differences, and failure as a flag."""
+
+import control
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from helpers import TS, setup
+
+from jaxdriver.lqg import driver_gains
+from jaxdriver.plant import driver_model
+from jaxdriver.riccati import kalman_gain, lqr_gain, riccati_map, solve_dare
+
+
+def random_system(seed, n=7, m=2, p=3):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    A *= 1.2 / max(abs(np.linalg.eigvals(A)))  # open loop unstable
+    B = rng.normal(size=(n, m))
+    C = rng.normal(size=(p, n))
+    Q = C.T @ C + 1e-3 * np.eye(n)
+    R = np.diag(rng.uniform(0.5, 2.0, m))
+    return A, B, C, Q, R
+
+
+def rel(a, b):
+    return np.abs(np.asarray(a) - b).max() / np.abs(b).max()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_lqr_matches_scipy_and_control(seed):
+    A, B, _, Q, R = random_system(seed)
+    K, ok = lqr_gain(*map(jnp.asarray, (A, B, Q, R)))
+    X = sla.solve_discrete_are(A, B, Q, R)
+    K_ref = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+    K_ctl, X_ctl, _ = control.dlqr(A, B, Q, R)
+    assert bool(ok)
+    assert rel(K, K_ref) < 1e-9
+    assert rel(K, K_ctl) < 1e-9
+    sol = solve_dare(jnp.asarray(A), jnp.asarray(B @ np.linalg.solve(R, B.T)), jnp.asarray(Q))
+    assert rel(sol.X, X) < 1e-9 and rel(sol.X, X_ctl) < 1e-9
+    assert max(abs(np.linalg.eigvals(A - B @ np.asarray(K)))) < 1
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_kalman_matches_scipy_and_control(seed):
+    A, B, C, _, _ = random_system(seed)
+    rng = np.random.default_rng(100 + seed)
+    Qn = np.diag(rng.uniform(0.1, 1.0, B.shape[1]))
+    Rn = np.diag(rng.uniform(0.1, 1.0, C.shape[0]))
+    M, P, ok = kalman_gain(*map(jnp.asarray, (A, B, Qn, C, 1 / np.diag(Rn))))
+    P_ref = sla.solve_discrete_are(A.T, C.T, B @ Qn @ B.T, Rn)
+    # python-control wants G QN G' exactly symmetric: pass G = B Qn^1/2, QN = I.
+    L_ctl, P_ctl, _ = control.dlqe(A, B @ np.sqrt(Qn), C, np.eye(B.shape[1]), Rn)
+    M_ref = P_ref @ C.T @ np.linalg.inv(C @ P_ref @ C.T + Rn)
+    assert bool(ok)
+    assert rel(P, P_ref) < 1e-9 and rel(P, P_ctl) < 1e-9
+    assert rel(M, M_ref) < 1e-9
+    assert rel(A @ np.asarray(M), L_ctl) < 1e-9  # control's L is the predictor gain A M
+    # Estimation error dynamics are stable.
+    assert max(abs(np.linalg.eigvals(A - A @ np.asarray(M) @ C))) < 1
+
+
+@pytest.mark.parametrize("trial", ["A7", "A10"])
+def test_driver_plant_gains_match_scipy(trial):
+    p, cond, sig, kind = setup(trial, 100)
+    model = jax.tree.map(np.asarray, driver_model(p, cond, kind, TS))
+    gains = driver_gains(driver_model(p, cond, kind, TS), p.q_delta, kind.sizes)
+    assert bool(gains.ok)
+    # Kalman filter: drop masked preview points (zero precision) for scipy.
+    keep = model.precision > 0
+    C, Rn = model.H[keep], np.diag(1 / model.precision[keep])
+    Qf = model.Gam @ model.Qn @ model.Gam.T
+    P = sla.solve_discrete_are(model.Phi.T, C.T, Qf, Rn)
+    M = P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
+    assert rel(np.asarray(gains.M)[:, keep], M) < 1e-9
+    assert np.all(np.asarray(gains.M)[:, ~keep] == 0)
+    # Residual and stability of the filter's own dynamics.
+    Gi = (C.T / np.diag(Rn)) @ C
+    res = np.asarray(riccati_map(jnp.asarray(P), jnp.asarray(model.Phi.T), jnp.asarray(Gi),
+                                 jnp.asarray(Qf))) - P
+    assert np.abs(res).max() < 1e-12 * np.abs(P).max()
+    assert max(abs(np.linalg.eigvals(np.asarray(gains.A_bar)))) < 1
+    # LQR on the full state, by scipy (a tiny state cost keeps it well posed there).
+    Bu = model.Gam[:, :1]
+    Q = np.outer(model.e0, model.e0)
+    X = sla.solve_discrete_are(model.Phi, Bu, Q, np.array([[float(p.q_delta)]]))
+    K = np.linalg.solve(float(p.q_delta) + Bu.T @ X @ Bu, Bu.T @ X @ model.Phi)[0]
+    assert rel(gains.K, K) < 1e-9
+    assert max(abs(np.linalg.eigvals(model.Phi - np.outer(Bu[:, 0], np.asarray(gains.K))))) < 1
+
+
+def test_gradient_matches_finite_differences():
+    A, B, _, Q, R = random_system(3, n=5, m=1)
+    G = B @ np.linalg.solve(R, B.T)
+    W = np.random.default_rng(0).normal(size=A.shape)
+
+    def f(a, q):
+        return jnp.sum(solve_dare(a, jnp.asarray(G), q).X * W)
+
+    gA, gQ = jax.grad(f, argnums=(0, 1))(jnp.asarray(A), jnp.asarray(Q))
+    h = 1e-6
+    for (i, j) in [(0, 0), (1, 3), (4, 2)]:
+        E = np.zeros_like(A)
+        E[i, j] = h
+        fd = (f(jnp.asarray(A + E), jnp.asarray(Q)) - f(jnp.asarray(A - E), jnp.asarray(Q))) / (2 * h)
+        assert abs(gA[i, j] - fd) <= 1e-6 * abs(fd)
+        Es = E + E.T
+        fd = (f(jnp.asarray(A), jnp.asarray(Q + Es)) - f(jnp.asarray(A), jnp.asarray(Q - Es))) / (2 * h)
+        assert abs(np.sum(np.asarray(gQ) * Es / h) - fd) <= 1e-6 * abs(fd)
+
+
+def test_failure_is_a_flag_not_nan():
+    A, B, _, Q, R = random_system(1)
+    As = jnp.stack([jnp.asarray(A), jnp.full_like(jnp.asarray(A), jnp.nan), jnp.asarray(A)])
+    Rs = jnp.stack([jnp.asarray(R), jnp.asarray(R), 0 * jnp.asarray(R)])  # R = 0: no solution
+    K, ok = jax.vmap(lqr_gain, in_axes=(0, None, None, 0))(As, jnp.asarray(B), jnp.asarray(Q), Rs)
+    assert list(np.asarray(ok)) == [True, False, False]
+    X = jax.vmap(solve_dare, in_axes=(0, None, None))(
+        As, jnp.asarray(B @ B.T), jnp.asarray(Q)).X
+    assert np.all(np.isfinite(np.asarray(X)))
+    g = jax.grad(lambda a: jnp.sum(jax.vmap(solve_dare, in_axes=(0, None, None))(
+        a, jnp.asarray(B @ B.T), jnp.asarray(Q)).X))(As)
+    assert np.all(np.isfinite(np.asarray(g)))

@@ -1,0 +1,160 @@
+"""The closed-loop prediction against the dense reference (tests/dense_reference.py)
+and against invariants: register padding, continuity off the grid, gradients,
+vmap, infeasible members, driver noise."""
+
+import dataclasses
+
+import dense_reference as ref
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import OTHER, TS, forcing, noise_rms_jit, predict_jit, reference_args, setup
+
+from jaxdriver.experiment import PARAM_NAMES, SEARCH_BOUNDS, TABLE5, DriverParams
+from jaxdriver.plant import Sizes
+from jaxdriver.simulate import _loop, markov_rows, series_inverse
+
+N = 1500  # 15 s: long enough for every transient, short enough for the reference
+
+
+def rel(a, b):
+    return np.abs(np.asarray(a) - b).max() / np.abs(b).max()
+
+
+@pytest.mark.parametrize("table", [TABLE5, OTHER], ids=["table5", "other"])
+@pytest.mark.parametrize("trial", ["A1", "A7", "A10", "A14"])
+def test_prediction_matches_dense_reference(trial, table):
+    p, cond, sig, kind = setup(trial, N, table)
+    pred = predict_jit(p, cond, sig, kind, TS)
+    d_ref = ref.delta_sim(*reference_args(trial, table), forcing(trial, N), TS)
+    assert bool(pred.ok)
+    assert rel(pred.delta, d_ref) < 1e-8
+
+
+@pytest.mark.parametrize("trial", ["A5", "A14"])
+def test_noise_rms_matches_dense_reference(trial):
+    p, cond, _, kind = setup(trial, N)
+    rms, ok = noise_rms_jit(p, cond, kind, TS)
+    assert bool(ok)
+    assert abs(float(rms) - ref.noise_rms(*reference_args(trial), TS)) < 1e-8 * float(rms)
+
+
+def test_noisy_simulation_matches_reference_loop():
+    trial = "A7"
+    p, cond, sig, kind = setup(trial, N)
+    rng = np.random.default_rng(3)
+    n_p = round(TABLE5["T_p"] / TS)
+    w = 0.3 * rng.normal(size=N)
+    v = 0.5 * rng.normal(size=(N, n_p + 3))
+    v_ours = np.zeros((N, kind.sizes.n_meas))
+    v_ours[:, : n_p + 1], v_ours[:, -2:] = v[:, : n_p + 1], v[:, -2:]
+    ours = _loop(p, cond, sig, kind, TS, noise=(jnp.asarray(w), jnp.asarray(v_ours)))
+    theirs = ref.simulate_loop(*reference_args(trial), forcing(trial, N), TS,
+                               process_noise=w, measurement_noise=v)
+    assert rel(ours.delta, theirs["delta"]) < 1e-8
+
+
+def test_register_padding_leaves_prediction_unchanged():
+    p, cond, sig, kind = setup("A14", N)
+    base = predict_jit(p, cond, sig, kind, TS).delta
+    s = kind.sizes
+    padded = dataclasses.replace(kind, sizes=Sizes(s.n_long + 4, s.n_prev + 5, s.n_reg + 12,
+                                                   s.d_max + 3))
+    assert rel(predict_jit(p, cond, sig, padded, TS).delta, base) < 1e-10
+
+
+@pytest.mark.parametrize("name", ["tau_vi", "tau_ve", "T_t", "T_p"])
+def test_continuous_across_grid_points(name):
+    p, cond, sig, kind = setup("A14", 800)
+    grid_value = float(getattr(p, name))  # Table 5 values lie on the 0.01 s grid
+    eps = 1e-9
+    below, at, above = (predict_jit(p.replace(**{name: grid_value + d}), cond,
+                                    sig, kind, TS).delta for d in (-eps, 0.0, eps))
+    scale = np.abs(at).max()
+    assert np.abs(above - below).max() < 1e-5 * scale
+    assert np.abs(at - below).max() < 1e-5 * scale
+    # A step of a tenth of a sample changes it visibly: the parameter does act.
+    moved = predict_jit(p.replace(**{name: grid_value + 0.1 * TS}), cond, sig,
+                        kind, TS).delta
+    assert np.abs(moved - at).max() > 1e-4 * scale
+
+
+GRID = ("tau_vi", "tau_ve", "T_t", "T_p")
+
+
+@pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
+def test_gradient_matches_finite_differences(off_grid):
+    p, cond, sig, kind = setup("A14", 600)
+    if off_grid:
+        p = p.replace(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=600))
+
+    def loss(q):
+        return jnp.sum(weights * predict_jit(q, cond, sig, kind, TS).delta)
+
+    grad = jax.jit(jax.grad(loss))(p)
+    for name in PARAM_NAMES:
+        x = float(getattr(p, name))
+        h = 1e-6 * max(abs(x), 0.01)
+
+        def at(d):
+            return float(loss(p.replace(**{name: x + d})))
+
+        if off_grid or name not in GRID:
+            fd = (at(h) - at(-h)) / (2 * h)
+        else:
+            # On the grid the delay interpolation has a kink (MODEL.md §9); the
+            # gradient is the one-sided derivative into the cell [i, i+1).
+            fd = (-3 * at(0.0) + 4 * at(h) - at(2 * h)) / (2 * h)
+        g = float(getattr(grad, name))
+        assert abs(g - fd) <= 1e-5 * abs(fd) + 1e-9, (name, g, fd)
+
+
+def random_params(n, seed):
+    rng = np.random.default_rng(seed)
+    vals = {k: rng.uniform(*SEARCH_BOUNDS[k], size=n) for k in PARAM_NAMES}
+    for k in ("q_delta", "V_a", "V_w", "V_p", "W"):  # log-uniform scales
+        lo, hi = SEARCH_BOUNDS[k]
+        vals[k] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=n))
+    return DriverParams.make(**vals)
+
+
+def test_vmap_equals_loop():
+    _, cond, sig, kind = setup("A1", 400)
+    pop = random_params(100, seed=1)
+    batched = jax.jit(jax.vmap(lambda q: jax.tree.map(
+        lambda x: x, predict_jit(q, cond, sig, kind, TS))))(pop)
+    for i in range(100):
+        one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
+        assert bool(one.ok) == bool(batched.ok[i])
+        assert np.abs(np.asarray(batched.delta[i]) - one.delta).max() <= 1e-10 * (
+            np.abs(np.asarray(one.delta)).max() + 1e-300)
+    assert bool(np.all(batched.ok))
+
+
+def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
+    p0, cond, sig, kind = setup("A7", 400)
+    pop = jax.tree.map(lambda x: jnp.stack([x] * 4), p0)
+    pop = pop._replace(q_delta=pop.q_delta.at[1].set(jnp.nan),
+                       V_p=pop.V_p.at[3].set(jnp.inf))
+    out = jax.vmap(predict_jit, in_axes=(0, None, None, None, None))(pop, cond, sig, kind, TS)
+    assert list(np.asarray(out.ok)) == [True, False, True, False]
+    assert np.all(np.isfinite(np.asarray(out.delta)))
+    good = predict_jit(p0, cond, sig, kind, TS).delta
+    assert rel(out.delta[2], good) < 1e-12
+    g = jax.grad(lambda q: jnp.sum(jax.vmap(predict_jit, in_axes=(0, None, None, None, None))(
+        q, cond, sig, kind, TS).delta ** 2))(pop)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+
+
+def test_sequence_tools():
+    rng = np.random.default_rng(0)
+    A = 0.3 * rng.normal(size=(5, 5))
+    C = rng.normal(size=(2, 5))
+    R = np.asarray(markov_rows(jnp.asarray(C), jnp.asarray(A), 37))
+    assert all(np.allclose(R[t], C @ np.linalg.matrix_power(A, t), rtol=1e-12, atol=1e-14)
+               for t in range(37))
+    a = np.concatenate([[1.0], 0.5 * rng.normal(size=299) * 0.9 ** np.arange(299)])
+    g = np.asarray(series_inverse(jnp.asarray(a), 300))
+    assert np.abs(np.convolve(a, g)[:300] - np.eye(1, 300)[0]).max() < 1e-12
