@@ -50,9 +50,10 @@ def _sda(A, G, H):
     def body(state):
         k, Ak, Gk, Hk, _ = state
         W = eye + Gk @ Hk
-        lu = jax.scipy.linalg.lu_factor(W)
-        WA = jax.scipy.linalg.lu_solve(lu, Ak)  # W^-1 A_k
-        WG = jax.scipy.linalg.lu_solve(lu, Gk)  # W^-1 G_k
+        # One solve for [W^-1 A_k, W^-1 G_k]. (lu_factor/lu_solve in this loop hung the
+        # XLA CPU runtime on repeated calls under jax 0.10; jnp.linalg.solve does not.)
+        WAG = jnp.linalg.solve(W, jnp.concatenate([Ak, Gk], axis=1))
+        WA, WG = WAG[:, :n], WAG[:, n:]
         A1 = Ak @ WA
         G1 = Gk + Ak @ WG @ Ak.T
         H1 = Hk + Ak.T @ Hk @ WA
