@@ -88,11 +88,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--batch", type=int, default=4, help="members vmapped at a time")
+    ap.add_argument("--population", type=int, default=100)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
     args = ap.parse_args()
     Ts = 0.01
     duration = 20.0 if args.quick else 120.0
-    pop_size = 8 if args.quick else 100
+    pop_size = 8 if args.quick else args.population
     exp = experiment(duration, Ts)
     print(f"14 trials x {duration:g} s at Ts={Ts}; population {pop_size}; "
           f"{jax.device_count()} JAX device(s)", flush=True)

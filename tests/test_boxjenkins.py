@@ -500,3 +500,34 @@ def test_model_rejects_invalid_polynomials():
         BoxJenkinsModel(
             B=([1.0],), F=([1.0],), C=[1.0], D=[1.0], nk=(0.5,), noise_variance=1, loss=1
         )
+
+
+# --------------------------------------------------------------------------- driver data
+
+
+@pytest.fixture(scope="module")
+def driver_trial():
+    """A13 (slow vehicle, all three forcing inputs, no preview) from the forward model,
+    with and without driver noise on the same forcing."""
+    from jaxdriver.experiment import TABLE5
+    from jaxdriver.simulate import generate_experiment
+
+    noisy = generate_experiment(TABLE5, trials=["A13"], seed=4, noise=True)
+    clean = generate_experiment(TABLE5, trials=["A13"], seed=4, noise=False)
+    return noisy, clean
+
+
+def test_fit_on_a_synthetic_driver_trial_reaches_the_noise_free_vaf(driver_trial):
+    noisy, clean = driver_trial
+    trial = noisy.trials["A13"]
+    t = noisy.time("A13")
+    assert np.array_equal(trial.f_t, clean.trials["A13"].f_t)
+    model, summary = fit_trial(t, trial.delta, {"f_t": trial.f_t, "f_v": trial.f_v,
+                                                "f_w": trial.f_w})
+    ident = window_mask(t, ID_WINDOW)
+    # The noise-free model output is the best any linear model can do on average.
+    best = vaf(trial.delta[ident], clean.trials["A13"].delta[ident])
+    assert summary["inputs"] == ["f_t", "f_v", "f_w"]
+    assert best - 3.0 < summary["vaf_id"] < best + 3.0, (summary["vaf_id"], best)
+    for poly in [*model.F, model.C]:
+        assert max_root(poly) < 1.0
