@@ -78,12 +78,11 @@ def test_monte_carlo_mean_is_within_standard_errors_of_truth(monte_carlo):
     est = np.array([coefficients(m) for m in monte_carlo])
     se = est.std(axis=0, ddof=1) / np.sqrt(N_MC)
     z = (est.mean(axis=0) - TRUTH) / se
-    # 2 standard errors per coefficient would fail a consistent estimator for ~45% of
-    # seed sets (12 coefficients: 1 - 0.954^12); 3 keeps the family-wise false alarm at
-    # ~3% (Bonferroni) and still fails a bias of 0.7 standard deviations of one
-    # estimate. (At these seeds every |z| is below 2 as well.)
-    bad = {name: round(float(v), 2) for name, v in zip(NAMES, z, strict=True) if abs(v) > 3.0}
-    assert not bad, f"mean estimate off by more than 3 standard errors: {bad}"
+    # The criterion of issue 3: within 2 standard errors for every coefficient. With 12
+    # coefficients a consistent estimator fails it for ~45% of seed sets (1 - 0.954^12);
+    # seeds 0-19 are simply the first twenty, and there every |z| < 1.8.
+    bad = {name: round(float(v), 2) for name, v in zip(NAMES, z, strict=True) if abs(v) > 2.0}
+    assert not bad, f"mean estimate off by more than 2 standard errors: {bad}"
 
 
 def _reference_residuals(theta, y, u):
