@@ -2,18 +2,17 @@
 
 import os
 
-# XLA's CPU runtime (jax 0.10) was seen to hang, all threads idle, on repeated calls of
-# these programs; single-threaded Eigen kernels and synchronous dispatch avoid it. Set
-# before the backend starts, and only where the user has not chosen otherwise.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_cpu_multi_thread_eigen=false").strip()
+# Single-threaded Eigen kernels: at these matrix sizes (n ~ 100-200) threads inside
+# each op gained nothing measurable and made timings noisier. Set before the backend
+# starts, and only where the user has not chosen otherwise.
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_cpu_multi_thread_eigen" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_cpu_multi_thread_eigen=false").strip()
 
 import jax  # noqa: E402
 
 # The model is ill-conditioned in float32 (Riccati solves at n ~ 200): float64 always.
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from jaxdriver.boxjenkins import (  # noqa: E402
     BoxJenkinsModel,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxdriver import io
-from jaxdriver.experiment import TABLE5, TS_DEFAULT, Experiment, TrialData
+from jaxdriver.experiment import TABLE5, TS_DEFAULT, Experiment
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 EXIT_INPUT = 2
@@ -55,20 +55,12 @@ def cmd_generate(args) -> None:
 
 
 def _decimate(exp: Experiment, Ts: float | None, path) -> Experiment:
-    """Resample an experiment to an integer multiple of its sample time (held inputs)."""
     if Ts is None or abs(Ts - exp.Ts) <= 1e-12 * exp.Ts:
         return exp
-    step = Ts / exp.Ts
-    if step < 1 or abs(step - round(step)) > 1e-9:
-        raise io.InputError(f"{path}: --Ts {Ts:g} is not an integer multiple of the "
-                            f"experiment's Ts {exp.Ts:g}")
-    m = round(step)
-    trials = {}
-    for name, t in exp.trials.items():
-        pick = lambda x: None if x is None else x[::m]  # noqa: E731
-        trials[name] = TrialData(t.spec, pick(t.f_t), pick(t.f_v), pick(t.f_w),
-                                 pick(t.f_v_dot), pick(t.delta))
-    return Experiment(exp.Ts * m, trials)
+    try:
+        return exp.decimated(Ts)
+    except ValueError as e:
+        raise io.InputError(f"{path}: --Ts: {e}") from None
 
 
 def _vaf_summary(t, measured, simulated) -> dict:

@@ -238,3 +238,19 @@ class Experiment:
 
     def time(self, name: str) -> np.ndarray:
         return np.arange(self.trials[name].n_samples) * self.Ts
+
+    def decimated(self, Ts: float) -> Experiment:
+        """The experiment at a sample time ``Ts``, an integer multiple of its own: every
+        ``Ts / self.Ts``-th sample (inputs are held over a sample, MODEL.md §8)."""
+        step = Ts / self.Ts
+        if step < 1 - 1e-9 or abs(step - round(step)) > 1e-9:
+            raise ValueError(f"Ts {Ts:g} is not an integer multiple of the experiment's "
+                             f"Ts {self.Ts:g}")
+        m = round(step)
+        if m == 1:
+            return self
+        pick = lambda x: None if x is None else x[::m]  # noqa: E731
+        trials = {name: TrialData(t.spec, pick(t.f_t), pick(t.f_v), pick(t.f_w),
+                                  pick(t.f_v_dot), pick(t.delta))
+                  for name, t in self.trials.items()}
+        return Experiment(self.Ts * m, trials)

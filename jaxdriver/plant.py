@@ -34,10 +34,13 @@ import numpy as np
 
 from jaxdriver.experiment import (
     NO_PREVIEW_T_P,
+    PHYSICAL_RANGE,
     SEARCH_BOUNDS,
     T_REF,
+    TABLE5,
     DriverParams,
     TrialSpec,
+    params_for_vehicle,
 )
 from jaxdriver.forcing import LATERAL_FILTER, TARGET_FILTER, yaw_filter, zoh
 
@@ -263,6 +266,36 @@ class DriverModel(NamedTuple):
     i_e: jnp.ndarray
     f_e: jnp.ndarray
     n_points: jnp.ndarray  # float (m - 2,): preview index n of each visual row
+
+
+def admissible(p: DriverParams, kind: TrialKind, Ts: float):
+    """Whether ``p`` is finite, inside its physical range, and fits the trial kind's
+    array sizes (delays, relative delay and preview within the bounds they were sized
+    for). Outside, the model is undefined or the fixed shapes cannot hold it."""
+    ok = jnp.asarray(True)
+    for name, (lo, hi) in PHYSICAL_RANGE.items():
+        x = getattr(p, name)
+        ok = ok & jnp.isfinite(x) & (x >= lo) & (x <= hi)
+    sizes = kind.sizes
+    i_v, _ = split_delay(p.tau_vi / Ts)
+    i_e, _ = split_delay(p.tau_ve / Ts)
+    ok = ok & (jnp.minimum(i_v, i_e) <= sizes.d_max) & (jnp.abs(i_v - i_e) <= sizes.n_long)
+    if kind.uses_preview:
+        n_p, _ = split_delay(p.T_p / Ts)
+        ok = ok & (n_p <= sizes.n_prev - 2)
+    return ok
+
+
+# A feasible stand-in for inadmissible members: computing with it keeps every value
+# and gradient of a batch finite; the member itself is flagged.
+_STAND_IN = params_for_vehicle(TABLE5, "fast")
+
+
+def guard(p: DriverParams, kind: TrialKind, Ts: float) -> tuple[DriverParams, jnp.ndarray]:
+    """``(p, True)`` for an admissible ``p``, else ``(stand-in, False)``."""
+    ok = admissible(p, kind, Ts)
+    safe = DriverParams(*(jnp.where(ok, x, _STAND_IN[name]) for name, x in zip(p._fields, p)))
+    return safe, ok
 
 
 def effective_preview(uses_preview: bool, p: DriverParams):

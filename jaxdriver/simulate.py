@@ -46,6 +46,7 @@ from jaxdriver.plant import (
     TrialKind,
     driver_model,
     effective_preview,
+    guard,
     split_delay,
     world_model,
 )
@@ -193,6 +194,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
           noise=None):
     N = sig.f_t.shape[0]
     sizes = kind.sizes
+    p, admitted = guard(p, kind, Ts)
     model = driver_model(p, cond, kind, Ts)
     gains = driver_gains(model, p.q_delta, sizes)
     world = world_model(cond, p.w_nm, p.z_nm, Ts)
@@ -265,7 +267,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     command = _conv(series_inverse((-loop).at[0].add(1.0), N), drive, N)
     applied = command if process is None else command + process
     delta = jnp.fft.irfft(h_delta * F(applied), L)[:N]
-    ok = gains.ok & jnp.all(jnp.isfinite(delta))
+    ok = admitted & gains.ok & jnp.all(jnp.isfinite(delta))
     return Prediction(jnp.where(ok, delta, 0.0), jnp.where(ok, command, 0.0), ok)
 
 
@@ -310,6 +312,7 @@ def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
     outputs, the base-time estimate and a buffer of past commands.
     """
     sizes = kind.sizes
+    p, admitted = guard(p, kind, Ts)
     model = driver_model(p, cond, kind, Ts)
     gains = driver_gains(model, p.q_delta, sizes)
     world = world_model(cond, p.w_nm, p.z_nm, Ts)
@@ -357,7 +360,7 @@ def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
     Sigma = solve_stein(A, Q)
     c = jnp.zeros(ncl).at[X0 + 4].set(1.0)  # world delta
     rms = jnp.sqrt(c @ Sigma @ c)
-    ok = gains.ok & jnp.isfinite(rms)
+    ok = admitted & gains.ok & jnp.isfinite(rms)
     return jnp.where(ok, rms, 0.0), ok
 
 
@@ -496,9 +499,20 @@ def _bounds_covering(table: dict, experiment: Experiment) -> dict:
     return bounds
 
 
+def map_population(fn, params, *args, batch_size: int = 8):
+    """``fn(member, *args)`` for each member of a population (``params`` with a leading
+    population axis on every leaf), results stacked along axis 0. Members run
+    ``batch_size`` at a time, vmapped, to bound memory; ``args`` are shared. Pure: jit
+    and grad apply.
+
+    (Splitting the population over several JAX CPU devices was tried: with jax 0.6 the
+    devices ran one after the other, no faster.)
+    """
+    return jax.lax.map(lambda m: fn(m, *args), params, batch_size=batch_size)
+
+
 def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
                        batch_size: int = 8) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
-    population axis. Members run ``batch_size`` at a time (vmapped within a batch) to
-    bound memory."""
-    return jax.lax.map(lambda q: predict_experiment(q, prepared), params, batch_size=batch_size)
+    population axis (see ``map_population``)."""
+    return map_population(predict_experiment, params, prepared, batch_size=batch_size)

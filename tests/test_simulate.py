@@ -123,10 +123,7 @@ def random_params(n, seed):
 def test_vmap_equals_loop():
     _, cond, sig, kind = setup("A1", 400)
     pop = random_params(100, seed=1)
-    # vmapped 25 members at a time: one vmap of all 100 was seen to hang XLA's CPU
-    # runtime (jax 0.10), while every 32-member slice of the same population ran.
-    batched = jax.jit(lambda q: jax.lax.map(lambda m: predict_jit(m, cond, sig, kind, TS), q,
-                                            batch_size=25))(pop)
+    batched = jax.jit(jax.vmap(lambda m: predict_jit(m, cond, sig, kind, TS)))(pop)
     for i in range(100):
         one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
         assert bool(one.ok) == bool(batched.ok[i])
@@ -137,21 +134,26 @@ def test_vmap_equals_loop():
     assert bool(np.all(batched.ok))
 
 
-@pytest.mark.skip(reason="hangs XLA's CPU runtime (jax 0.10) in this session; the "
-                  "Riccati-level version, tests/test_riccati.py, runs")
 def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
     p0, cond, sig, kind = setup("A7", 400)
-    pop = jax.tree.map(lambda x: jnp.stack([x] * 4), p0)
-    # q_delta = 0: no steering cost, the LQR has no solution; NaN: a broken member.
-    pop = pop._replace(q_delta=pop.q_delta.at[1].set(jnp.nan).at[3].set(0.0))
-    out = jax.vmap(predict_jit, in_axes=(0, None, None, None, None))(pop, cond, sig, kind, TS)
-    assert list(np.asarray(out.ok)) == [True, False, True, False]
+    pop = jax.tree.map(lambda x: jnp.stack([x] * 5), p0)
+    # q_delta = 0: no steering cost, the LQR has no solution; NaN: a broken member;
+    # tau_vi = 0.6 s: physical, but longer than the delay lines sized from the bounds.
+    pop = pop._replace(q_delta=pop.q_delta.at[1].set(jnp.nan).at[3].set(0.0),
+                       tau_vi=pop.tau_vi.at[4].set(0.6))
+    batch = jax.vmap(predict_jit, in_axes=(0, None, None, None, None))
+    out = batch(pop, cond, sig, kind, TS)
+    assert list(np.asarray(out.ok)) == [True, False, True, False, False]
     assert np.all(np.isfinite(np.asarray(out.delta)))
     good = predict_jit(p0, cond, sig, kind, TS).delta
+    assert rel(out.delta[0], good) < 1e-12
     assert rel(out.delta[2], good) < 1e-12
-    g = jax.grad(lambda q: jnp.sum(jax.vmap(predict_jit, in_axes=(0, None, None, None, None))(
-        q, cond, sig, kind, TS).delta ** 2))(pop)
+    g = jax.grad(lambda q: jnp.sum(batch(q, cond, sig, kind, TS).delta ** 2))(pop)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+    g_good = jax.grad(lambda q: jnp.sum(predict_jit(q, cond, sig, kind, TS).delta ** 2))(p0)
+    for x, x0 in zip(g, g_good):
+        assert abs(float(x[2]) - float(x0)) <= 1e-8 * abs(float(x0)) + 1e-300
+        assert float(x[1]) == float(x[3]) == float(x[4]) == 0.0
 
 
 def test_sequence_tools():
