@@ -187,7 +187,8 @@ def prewhiten_filter(C, D, x, *, method: str = "fft"):
 class BoxJenkinsModel:
     """An identified MISO Box-Jenkins model (MATLAB ``bj`` conventions, module docstring).
 
-    ``B[i]`` has ``nb_i`` coefficients multiplying ``q^-nk[i], q^-nk[i]-1, ..``; ``F[i]``,
+    ``B[i]`` has ``nb_i`` coefficients multiplying ``q^-nk[i], q^-nk[i]-1, ..``; a negative
+    ``nk[i]`` is a lead (the output anticipates a previewed input, `fit_trial`). ``F[i]``,
     ``C`` and ``D`` are monic ``[1, ...]``. ``loss`` is ``mean(eps^2)`` over the samples the
     cost used (MATLAB's loss function for one output); ``noise_variance`` is the same sum
     divided by ``samples - parameters`` (the unbiased innovation variance).
@@ -221,8 +222,6 @@ class BoxJenkinsModel:
                 raise ValueError(f"BoxJenkinsModel: {name} must be monic, got {poly.tolist()}")
         if any(b.size < 1 for b in B):
             raise ValueError("BoxJenkinsModel: every B needs at least one coefficient")
-        if any(k < 0 for k in nk):
-            raise ValueError(f"BoxJenkinsModel: delays must be >= 0, got {nk}")
         if not all(np.all(np.isfinite(p)) for p in (*B, *F, C, D)):
             raise ValueError("BoxJenkinsModel: coefficients must be finite")
         for arr in (*B, *F, C, D):
@@ -379,12 +378,15 @@ def _delay_candidates(nk, n_inputs: int) -> tuple[tuple[int, ...], ...]:
 
 
 def _delay(x: np.ndarray, k: int) -> np.ndarray:
-    """``x(t - k)`` with zeros before the record (zero initial state)."""
+    """``x(t - k)`` with zeros outside the record (zero initial state; a negative ``k``
+    is a lead, with zeros after the record)."""
     if k == 0:
         return x
     out = np.zeros_like(x)
-    if k < x.shape[0]:
+    if 0 < k < x.shape[0]:
         out[k:] = x[:-k]
+    elif 0 < -k < x.shape[0]:
+        out[:k] = x[-k:]
     return out
 
 
@@ -1011,20 +1013,40 @@ def fit_box_jenkins_delays(
 # The driver experiment.
 
 
+# Delay ranges searched for the driver experiment (seconds): sensory and neuromuscular
+# lags stay under 0.4 s; with preview the steering may anticipate the target by about
+# the preview time plus the target shift (Table 5: 0.85 + 0.55 s), and on synthetic
+# A9 data a search capped at 0.6 s lost a third of the VAF.
+MAX_DELAY_S = 0.4
+MAX_LEAD_S = 1.5
+
+
+def trial_delay_ranges(Ts: float, preview: bool) -> dict[str, range]:
+    """Delay candidates (samples) per forcing input for a trial sampled at ``Ts``: leads
+    on ``f_t`` only where the driver previews the target."""
+    d = round(MAX_DELAY_S / Ts)
+    lead = round(MAX_LEAD_S / Ts) if preview else 0
+    return {"f_t": range(-lead, d), "f_v": range(d), "f_w": range(d)}
+
+
 def fit_trial(
     t,
     delta,
     forcing: Mapping[str, np.ndarray],
     *,
     order: int = 5,
-    nk_range: range = range(40),
+    nk_range: range | Mapping[str, range] = range(40),
 ) -> tuple[BoxJenkinsModel, dict]:
     """Box-Jenkins fit of one trial (paper §4.1, MODEL.md §10), orders ``order``.
 
     ``delta`` (steering angle) is modelled from the trial's non-zero forcing inputs among
     ``f_t, f_v, f_w`` (in that order; missing, ``None`` or identically zero ones are left
     out, other keys ignored) with ``nb = nf = nc = nd = order`` and each delay searched over
-    ``nk_range`` (samples).
+    ``nk_range`` (samples): one range for every input or one per input name (inputs not
+    named get ``range(40)``). A range may reach below zero: with preview the driver
+    steers ahead of the target, so the best ``f_t`` "delay" is a lead. A lead is fitted
+    on the input advanced by the recorded samples that follow (not zeros), so the
+    cost window sees the true future input.
 
     The cost covers the identification window ``ID_WINDOW`` (15-90 s) only. The samples
     before it are passed as a prehistory that merely warms up the filters (``burn_in``),
@@ -1054,11 +1076,6 @@ def fit_trial(
         raise ValueError(f"fit_trial: order must be an int >= 1, got {order!r}")
     if not isinstance(forcing, Mapping):
         raise TypeError("fit_trial: forcing must be a dict of named input signals")
-    delays = list(nk_range) if _iterable(nk_range) else None
-    if not delays or not all(_is_int(k) and k >= 0 for k in delays):
-        raise ValueError(
-            f"fit_trial: nk_range must be a non-empty range of delays >= 0, got {nk_range!r}"
-        )
     names, columns = [], []
     for name in FORCING_INPUTS:
         if forcing.get(name) is None:
@@ -1071,6 +1088,21 @@ def fit_trial(
             columns.append(sig)
     if not columns:
         raise ValueError(f"fit_trial: no non-zero forcing input among {FORCING_INPUTS}")
+    ranges = nk_range if isinstance(nk_range, Mapping) else dict.fromkeys(names, nk_range)
+    candidates = []
+    for name in names:
+        r = ranges.get(name, range(40))
+        delays = list(r) if _iterable(r) else None
+        if not delays or not all(_is_int(k) for k in delays):
+            raise ValueError(
+                f"fit_trial: nk_range for {name} must be a non-empty range of integer "
+                f"delays, got {r!r}"
+            )
+        candidates.append(delays)
+    # Leads: fit on inputs advanced by `lead` samples, delays shifted to >= 0.
+    lead = [max(0, -min(c)) for c in candidates]
+    columns = [_delay(x, -s) for x, s in zip(columns, lead)]
+    shifted = [[k + s for k in c] for c, s in zip(candidates, lead)]
     U = np.stack(columns, axis=1)
     id_mask = window_mask(t, ID_WINDOW)
     if not np.any(id_mask):
@@ -1080,7 +1112,7 @@ def fit_trial(
     id_idx = np.flatnonzero(id_mask)
     start, stop = int(id_idx[0]), int(id_idx[-1]) + 1
     structure = _Structure((order,) * len(names), (order,) * len(names), order, order)
-    burn_in = max(start, structure.max_lag([max(delays)] * len(names)))
+    burn_in = max(start, structure.max_lag([max(c) for c in shifted]))
     model = fit_box_jenkins_delays(
         delta[:stop],
         U[:stop],
@@ -1088,9 +1120,11 @@ def fit_trial(
         nc=order,
         nd=order,
         nf=order,
-        nk_range=[delays] * len(names),
+        nk_range=shifted,
         burn_in=burn_in,
     )
+    model = dataclasses.replace(model, nk=tuple(k - s for k, s in zip(model.nk, lead)))
+    U = np.stack([_as_signal(n, forcing[n]) for n in names], axis=1)
     sim = model.simulate(U)
     val_mask = window_mask(t, VAL_WINDOW)
     summary = {

@@ -103,7 +103,7 @@ def cmd_simulate(args) -> None:
 
 
 def cmd_bj(args) -> None:
-    from jaxdriver.boxjenkins import fit_trial
+    from jaxdriver.boxjenkins import fit_trial, trial_delay_ranges
 
     exp = io.load_experiment(args.exp_dir)
     files, summary = {}, {"Ts": exp.Ts, "trials": {}}
@@ -113,7 +113,8 @@ def cmd_bj(args) -> None:
         _log(f"Box-Jenkins {name} ...")
         forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
         try:
-            model, entry = fit_trial(exp.time(name), trial.delta, forcing)
+            model, entry = fit_trial(exp.time(name), trial.delta, forcing,
+                                     nk_range=trial_delay_ranges(exp.Ts, trial.spec.uses_preview))
         except ValueError as e:
             raise io.InputError(f"{args.exp_dir}: trial {name}: {e}") from None
         files[f"{name}.json"] = io.json_text(model.to_dict())

@@ -343,9 +343,10 @@ def _zoh(num, den):
     return np.ravel(b), a
 
 
-def emulated_trial(seed):
+def emulated_trial(seed, ft_lead=0):
     """120 s at 100 Hz: smooth forcing (f_w identically zero, as in a trial without it),
-    steering = random stable order-5 responses with delays + coloured noise."""
+    steering = random stable order-5 responses with delays + coloured noise. With
+    ``ft_lead``, the response to ``f_t`` anticipates it by that many samples (preview)."""
     rng = np.random.default_rng(seed)
     n = 12_000
     t = np.arange(n) * TS
@@ -371,7 +372,12 @@ def emulated_trial(seed):
         num = np.real(np.poly(-rng.uniform(0.5, 10.0, size=4)))
         b, a = _zoh(num, den)
         k = int(rng.integers(10, 25))
-        resp = lfilter(np.r_[np.zeros(k), b[1:]], a, sig)  # ZOH: b[0] = 0, delay k + 1
+        if sig is f_t and ft_lead:
+            k = -ft_lead
+            sig = np.r_[sig[ft_lead:], np.zeros(ft_lead)]  # f_t(t + lead)
+            resp = lfilter(b, a, sig)  # ZOH: b[0] = 0, delay 1 - lead
+        else:
+            resp = lfilter(np.r_[np.zeros(k), b[1:]], a, sig)  # ZOH: b[0] = 0, delay k + 1
         det += resp / np.std(resp)
         true_nk.append(k + 1)
     d = np.real(np.poly(np.exp(-TS * np.array([0.5, 1.5, 3.0, 9.0, 12.0]))))
@@ -415,6 +421,31 @@ def test_fit_trial_uses_nothing_after_the_identification_window(trial_fit):
     assert model2.nk == model.nk
     np.testing.assert_array_equal(model2.C, model.C)
     assert summary2["loss"] == model.loss
+
+
+def test_fit_trial_finds_a_lead_on_the_previewed_input():
+    """With preview the driver steers ahead of the target: the best f_t "delay" is
+    negative. The search reaches it when the range allows, and the returned model
+    simulates with that lead."""
+    t, delta, forcing, det, true_nk = emulated_trial(seed=5, ft_lead=30)
+    assert true_nk[0] == -29
+    model, summary = fit_trial(t, delta, forcing, order=5,
+                               nk_range={"f_t": range(-40, 10), "f_v": range(40)})
+    assert summary["nk"][0] == -29
+    sim = model.simulate(np.stack([forcing["f_t"], forcing["f_v"]], axis=1))
+    mask = window_mask(t, ID_WINDOW)
+    assert summary["vaf_id"] == pytest.approx(vaf(delta[mask], sim[mask]), abs=1e-12)
+    assert summary["vaf_id"] > vaf(delta[mask], det[mask]) - 2.0
+    # Restricted to delays >= 0 the fit cannot anticipate and is much poorer.
+    _, causal = fit_trial(t, delta, forcing, order=5, nk_range=range(40))
+    assert causal["vaf_id"] < summary["vaf_id"] - 5.0
+
+
+def test_model_with_a_lead_simulates_the_advanced_input():
+    u = np.random.default_rng(0).standard_normal(50)
+    m = BoxJenkinsModel(B=([2.0],), F=([1.0],), C=[1.0], D=[1.0], nk=(-3,), noise_variance=1,
+                        loss=1)
+    np.testing.assert_array_equal(m.simulate(u), 2.0 * np.r_[u[3:], np.zeros(3)])
 
 
 # ----------------------------------------------------------------------------------------
@@ -474,7 +505,8 @@ BAD_TRIALS = {
     "t and delta lengths": ({"delta": _D[:-5]}, "samples"),
     "record before the window": ({"t": _T - 200.0}, "identification window"),
     "empty delay range": ({"nk_range": range(0)}, "nk_range"),
-    "negative delays": ({"nk_range": range(-2, 3)}, "nk_range"),
+    "non-integer delays": ({"nk_range": [0.5, 1.5]}, "nk_range"),
+    "empty range of one input": ({"nk_range": {"f_t": range(3, 3)}}, "nk_range for f_t"),
     "order zero": ({"order": 0}, "order"),
 }
 

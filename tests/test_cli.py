@@ -12,6 +12,7 @@ import pytest
 
 from jaxdriver.cli import main
 from jaxdriver.experiment import TABLE5
+from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 
 @pytest.fixture(scope="module")
@@ -146,3 +147,43 @@ def test_exit_status_from_the_console_script(tmp_path):
     assert r.returncode == 2
     assert r.stderr.strip() == f"jaxdriver: error: {missing}: not a directory"
     assert not Path(tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def preview_experiment(tmp_path_factory):
+    """A9: slow vehicle with preview; Table 5's target shift T_t = 0.55 s makes the
+    driver steer well ahead of the target."""
+    out = tmp_path_factory.mktemp("bj") / "exp"
+    assert main(["generate", str(out), "--trials", "A9", "--seed", "2"]) == 0
+    return out
+
+
+def test_bj_writes_models_and_a_summary(preview_experiment, params_file, tmp_path, capsys):
+    out = tmp_path / "bj"
+    assert main(["bj", str(preview_experiment), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    entry = summary["trials"]["A9"]
+    assert entry["inputs"] == ["f_t"]  # A9 has no lateral or yaw forcing
+    assert entry["nk"][0] < 0  # a lead: the previewed target is anticipated
+    # The linear bound reaches the noise-free true model's VAF on each window.
+    assert main(["simulate", str(preview_experiment), "--params", str(params_file),
+                 "--out", str(tmp_path / "sim")]) == 0
+    data = np.genfromtxt(preview_experiment / "A9.csv", delimiter=",", names=True)
+    sim = np.genfromtxt(tmp_path / "sim" / "A9.csv", delimiter=",", names=True)["delta_sim"]
+    for key, window in (("vaf_id", ID_WINDOW), ("vaf_val", VAL_WINDOW)):
+        mask = window_mask(data["t"], window)
+        assert entry[key] > vaf(data["delta"][mask], sim[mask]) - 5.0, key
+    model = json.loads((out / "A9.json").read_text())
+    assert set(model) >= {"B", "F", "C", "D", "nk", "noise_variance"}
+    assert model["nk"] == entry["nk"] and len(model["F"][0]) == 6  # order 5, monic
+    assert "A9" in capsys.readouterr().out
+
+
+def test_bj_without_measured_steering_is_one_clear_line(preview_experiment, tmp_path, capsys):
+    exp = copy_experiment(preview_experiment, tmp_path / "exp")
+    edit_csv(exp / "A9.csv", lambda ls: [",".join(x.split(",")[:5]) for x in ls])
+    out = tmp_path / "bj"
+    assert main(["bj", str(exp), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trial A9 has no measured 'delta' column" in err[0], err
+    assert not out.exists()
