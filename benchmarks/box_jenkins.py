@@ -4,7 +4,9 @@ Synthetic trials resembling the experiment: 120 s at 100 Hz, forcing inputs from
 filters of MODEL.md §4 (ZOH, driven by white noise), the steering angle from a random
 stable order-5 MISO BJ system with delays (a continuous 5-pole, 4-zero response per
 input, ZOH-discretised, then delayed) plus order-5 coloured noise. Each fit is
-`fit_trial`: cost on the 75 s identification window, delays searched over 0-39 samples.
+`fit_trial`: cost on the 75 s identification window, delays searched as `jaxdriver bj`
+searches them (`trial_delay_ranges`: 0-39 samples, and on the preview trials A2, A7,
+A9, A14 also leads of f_t down to -150 samples).
 
     python benchmarks/box_jenkins.py           # one 3-input fit + the 14-trial set
     python benchmarks/box_jenkins.py --quick   # one 3-input fit + 3 trials
@@ -25,7 +27,8 @@ import numpy as np
 from scipy import signal
 
 import jaxdriver  # noqa: F401  (float64)
-from jaxdriver.boxjenkins import FORCING_INPUTS, fit_trial
+from jaxdriver.boxjenkins import FORCING_INPUTS, fit_trial, trial_delay_ranges
+from jaxdriver.experiment import TRIALS
 
 TS = 0.01
 DURATION = 120.0
@@ -33,7 +36,6 @@ U_FAST = 40.0  # m/s, the fast vehicle: scales H_fw (MODEL.md §4)
 # Inputs per trial A1-A14 (Table 2: the number of non-zero forcing amplitudes).
 INPUTS_PER_TRIAL = [1, 1, 1, 1, 2, 3, 3, 1, 1, 1, 1, 2, 3, 3]
 NOISE_FRACTION = 0.15  # share of the steering variance that is noise (VAF ~ 85%)
-DELAY_RANGE = range(40)
 RESULTS = Path(__file__).parent / "results" / "box_jenkins.json"
 
 
@@ -115,9 +117,10 @@ def synthetic_trial(rng, n_inputs: int):
     return t, det + noise, forcing, (B, F, nk, C, D)
 
 
-def time_trial(t, delta, forcing):
+def time_trial(t, delta, forcing, preview=False):
     t0 = time.perf_counter()
-    _, summary = fit_trial(t, delta, forcing, order=5, nk_range=DELAY_RANGE)
+    _, summary = fit_trial(t, delta, forcing, order=5,
+                           nk_range=trial_delay_ranges(TS, preview))
     return time.perf_counter() - t0, summary
 
 
@@ -130,16 +133,16 @@ def main(argv=None):
     t, delta, forcing, truth = synthetic_trial(rng, 3)
     single_s, single = time_trial(t, delta, forcing)
 
-    per_trial = INPUTS_PER_TRIAL[4:7] if args.quick else INPUTS_PER_TRIAL
+    names = list(TRIALS)[4:7] if args.quick else list(TRIALS)
     rows = []
     t_all = time.perf_counter()
-    for idx, n_inputs in enumerate(per_trial):
+    for name in names:
+        n_inputs = INPUTS_PER_TRIAL[int(name[1:]) - 1]
+        preview = TRIALS[name].uses_preview
         t, delta, forcing, truth = synthetic_trial(rng, n_inputs)
-        seconds, summary = time_trial(t, delta, forcing)
-        rows.append(
-            {"trial": idx + 1, "n_inputs": n_inputs, "seconds": seconds, "true_nk": truth[2]}
-            | summary
-        )
+        seconds, summary = time_trial(t, delta, forcing, preview)
+        rows.append({"trial": name, "n_inputs": n_inputs, "preview": preview,
+                     "seconds": seconds, "true_nk": truth[2]} | summary)
     total_s = time.perf_counter() - t_all
 
     print(f"single 3-input fit (75 s window, delays 0-39): {single_s:.2f} s, nk={single['nk']}")
@@ -158,7 +161,9 @@ def main(argv=None):
         "benchmark": "box_jenkins",
         "quick": args.quick,
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-        "settings": {"ts": TS, "duration_s": DURATION, "order": 5, "nk_range": [0, 39]},
+        "settings": {"ts": TS, "duration_s": DURATION, "order": 5,
+                     "delays": {k: [r.start, r.stop - 1]
+                                for k, r in trial_delay_ranges(TS, True).items()}},
         "single_fit_3_inputs_s": single_s,
         "single_fit_summary": single,
         "trials_total_s": total_s,
