@@ -23,7 +23,10 @@ import jax
 import jax.numpy as jnp
 
 SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
-SDA_RTOL = 1e-14
+# Stop when one step changes X by less than this (relative). Convergence is quadratic
+# by then, so the error left is about the square of the last change: 1e-10 leaves
+# ~1e-20, and saves the one or two steps a tighter tolerance would spend on rounding.
+SDA_RTOL = 1e-10
 RESIDUAL_RTOL = 1e-8
 SMITH_ITERS = 48  # Stein solve: rho(Ac)^(2^k) -> 0
 
