@@ -29,6 +29,7 @@ SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 
 SDA_RTOL = 1e-10
 RESIDUAL_RTOL = 1e-8
 SMITH_ITERS = 48  # Stein solve: rho(Ac)^(2^k) -> 0
+SMITH_RTOL = 1e-14  # adjoint Stein solve: stop when a step adds less than this
 
 
 class RiccatiSolution(NamedTuple):
@@ -96,14 +97,34 @@ def closed_loop(X, A, G):
     return jnp.linalg.solve(jnp.eye(n) + G @ X, A)
 
 
-def solve_stein(Ac, Q):
-    """Solve ``L = Ac L Ac' + Q`` by Smith doubling (requires rho(Ac) < 1)."""
+def solve_stein(Ac, Q, rtol: float | None = None):
+    """Solve ``L = Ac L Ac' + Q`` by Smith doubling (requires rho(Ac) < 1).
 
-    def body(_, state):
-        Ak, L = state
-        return Ak @ Ak, L + Ak @ L @ Ak.T
+    With ``rtol`` the doubling stops once a step adds less than ``rtol`` (relative):
+    the increments shrink like ``rho^(2^k)``, so what is left is far below rounding.
+    That is a ``while_loop``, not reverse-differentiable; without ``rtol`` a fixed
+    ``SMITH_ITERS`` steps run, differentiable by ``grad``.
+    """
+    if rtol is None:
+        def body(_, state):
+            Ak, L = state
+            return Ak @ Ak, L + Ak @ L @ Ak.T
 
-    _, L = jax.lax.fori_loop(0, SMITH_ITERS, body, (Ac, Q))
+        _, L = jax.lax.fori_loop(0, SMITH_ITERS, body, (Ac, Q))
+        return L
+
+    def cond(state):
+        k, _, _, change = state
+        return (k < SMITH_ITERS) & (change > rtol)
+
+    def body(state):
+        k, Ak, L, _ = state
+        step = Ak @ L @ Ak.T
+        L = L + step
+        change = jnp.linalg.norm(step) / jnp.maximum(jnp.linalg.norm(L), 1e-300)
+        return k + 1, Ak @ Ak, L, change
+
+    _, _, L, _ = jax.lax.while_loop(cond, body, (0, Ac, Q, jnp.asarray(jnp.inf, Q.dtype)))
     return L
 
 
@@ -113,7 +134,7 @@ def _solve_bwd(res, cot):
     Xbar = 0.5 * (Xbar + Xbar.T)
     Ac = closed_loop(X, A, G)
     # Fixed point X = F(X, theta): dX = Ac' dX Ac + dF/dtheta; adjoint Stein equation.
-    Lam = solve_stein(Ac, Xbar)
+    Lam = solve_stein(Ac, Xbar, rtol=SMITH_RTOL)
     _, vjp = jax.vjp(lambda a, g, h: riccati_map(X, a, g, h), A, G, H)
     gA, gG, gH = vjp(Lam)
     zero = jnp.zeros_like
