@@ -5,7 +5,10 @@ with the Table 5 parameters, side by side in one run:
       (tests/dense_reference.py);
   (b) jaxdriver, one parameter set;
   (c) jaxdriver, per member of a vmapped population of 100;
-  (d) jaxdriver value_and_grad of a scalar loss, per member of the population.
+  (d) jaxdriver value_and_grad of a scalar loss, per member of the population;
+  (e) for reference, one parameter set at coarser sample times (the recorded signals
+      decimated, as ``jaxdriver simulate --Ts``) and the VAF of that prediction
+      against the Ts = 0.01 one, per trial (the smallest is reported).
 
 Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
@@ -40,6 +43,7 @@ from jaxdriver.experiment import (  # noqa: E402
     params_for_vehicle,
 )
 from jaxdriver.forcing import generate_forcing  # noqa: E402
+from jaxdriver.metrics import vaf  # noqa: E402
 from jaxdriver.simulate import (  # noqa: E402
     params_by_vehicle,
     predict_experiment,
@@ -148,6 +152,24 @@ def main():
     print(f"(d) value_and_grad: {t_d:.2f} s total, {t_d / pop_size * 1e3:.1f} ms per member",
           flush=True)
 
+    # (e) coarser sample times, one parameter set.
+    coarse = {}
+    for Ts_c in (0.02, 0.05):
+        m = round(Ts_c / Ts)
+        prep_c = prepare(exp.decimated(Ts_c))
+        single_c = params_by_vehicle(TABLE5, prep_c.vehicles)
+        f_e = jax.jit(predict_experiment)
+        jax.block_until_ready(f_e(single_c, prep_c))
+        t_e, out_e = timed(lambda: f_e(single_c, prep_c), repeat=3)
+        vafs = {n: vaf(np.asarray(out_b[n].delta)[::m], np.asarray(out_e[n].delta))
+                for n in exp.trials}
+        worst = min(vafs, key=vafs.get)
+        coarse[str(Ts_c)] = {"single_s": t_e, "ratio_a_over_single": t_a / t_e,
+                             "min_vaf_vs_Ts_0.01": vafs[worst], "min_vaf_trial": worst,
+                             "vaf_vs_Ts_0.01": vafs}
+        print(f"(e) Ts={Ts_c}: one set {t_e:.3f} s ({t_a / t_e:.1f}x the baseline); VAF vs "
+              f"Ts=0.01 >= {vafs[worst]:.2f} % (worst {worst})", flush=True)
+
     result = {
         "config": {"Ts": Ts, "duration_s": duration, "trials": 14, "population": pop_size,
                    "batch_size": args.batch, "devices": jax.device_count(),
@@ -166,6 +188,7 @@ def main():
         "ratio_a_over_b": t_a / t_b,
         "ratio_a_over_c": t_a / (t_c / pop_size),
         "ratio_d_over_c": t_d / t_c,
+        "e_coarse_Ts": coarse,
     }
     print()
     print(f"{'':32s}{'seconds':>10s}{'a / x':>10s}")
