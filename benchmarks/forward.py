@@ -12,27 +12,39 @@ with the Table 5 parameters, side by side in one run:
 
 Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
+
+The baseline runs in a child process with OpenBLAS's default threads (both cores for
+scipy's LAPACK), jaxdriver here with its own settings (single-threaded kernels, one
+JAX device per core); the child gets the same forcing signals.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# What the user chose for OpenBLAS before jaxdriver sets its default; the baseline
+# child gets that (or the library default, all cores).
+_USER_OPENBLAS = os.environ.get("OPENBLAS_NUM_THREADS")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxdriver  # noqa: E402, F401  (first: thread settings before scipy loads)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import dense_reference as ref  # noqa: E402
 
-import jaxdriver  # noqa: E402, F401
 from jaxdriver.experiment import (  # noqa: E402
     SEARCH_BOUNDS,
     TABLE5,
@@ -45,6 +57,7 @@ from jaxdriver.experiment import (  # noqa: E402
 from jaxdriver.forcing import generate_forcing  # noqa: E402
 from jaxdriver.metrics import vaf  # noqa: E402
 from jaxdriver.simulate import (  # noqa: E402
+    map_population,
     params_by_vehicle,
     predict_experiment,
     predict_population,
@@ -88,10 +101,53 @@ def population(size, seed=0):
     return out
 
 
+SIGNALS = ("f_t", "f_v", "f_v_dot", "f_w")
+
+
+def baseline(exp):
+    """(a): the scipy reference of every trial; returns (seconds, {trial: delta})."""
+    t0 = time.perf_counter()
+    out = {}
+    for name, trial in exp.trials.items():
+        spec = trial.spec
+        signals = {k: getattr(trial, k) for k in SIGNALS}
+        veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r", "I",
+                                                     "G", "U")}
+        out[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
+                                  spec.W_t, spec.W_v, spec.W_w, spec.preview, signals, exp.Ts)
+    return time.perf_counter() - t0, out
+
+
+def baseline_in_child(exp):
+    """Run `baseline` in a fresh process with OpenBLAS's default threading."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "in.npz"
+        np.savez(data, Ts=exp.Ts, **{f"{n}:{k}": getattr(t, k)
+                                     for n, t in exp.trials.items() for k in SIGNALS})
+        env = dict(os.environ)
+        env["OPENBLAS_NUM_THREADS"] = _USER_OPENBLAS or str(os.cpu_count() or 1)
+        subprocess.run([sys.executable, __file__, "--baseline-child", tmp], env=env,
+                       check=True)
+        res = np.load(Path(tmp) / "out.npz")
+        return float(res["seconds"]), {n: res[n] for n in exp.trials}
+
+
+def _baseline_child(tmp):
+    data = np.load(Path(tmp) / "in.npz")
+    names = sorted({k.split(":")[0] for k in data.files if ":" in k}, key=lambda n: int(n[1:]))
+    trials = {n: TrialData(TRIALS[n], *(data[f"{n}:{k}"] for k in ("f_t", "f_v", "f_w",
+                                                                    "f_v_dot")))
+              for n in names}
+    seconds, out = baseline(Experiment(float(data["Ts"]), trials))
+    np.savez(Path(tmp) / "out.npz", seconds=seconds, **out)
+
+
 def main():
+    if len(sys.argv) == 3 and sys.argv[1] == "--baseline-child":
+        return _baseline_child(sys.argv[2])
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--batch", type=int, default=4, help="members vmapped at a time")
+    ap.add_argument("--batch", type=int, default=2, help="members vmapped at a time")
     ap.add_argument("--population", type=int, default=100)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
     args = ap.parse_args()
@@ -103,17 +159,7 @@ def main():
           f"{jax.device_count()} JAX device(s)", flush=True)
 
     # (a) baseline
-    t0 = time.perf_counter()
-    ref_delta = {}
-    for name, trial in exp.trials.items():
-        spec = trial.spec
-        signals = {"f_t": trial.f_t, "f_v": trial.f_v, "f_v_dot": trial.f_v_dot,
-                   "f_w": trial.f_w}
-        veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r", "I",
-                                                     "G", "U")}
-        ref_delta[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
-                                        spec.W_t, spec.W_v, spec.W_w, spec.preview, signals, Ts)
-    t_a = time.perf_counter() - t0
+    t_a, ref_delta = baseline_in_child(exp)
     print(f"(a) scipy baseline: {t_a:.2f} s", flush=True)
 
     prepared = prepare(exp)
@@ -134,7 +180,8 @@ def main():
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0
     t_c, _ = timed(lambda: f_c(pop, prepared))
-    print(f"(c) population: {t_c:.2f} s total, {t_c / pop_size * 1e3:.1f} ms per member", flush=True)
+    print(f"(c) population: {t_c:.2f} s total, {t_c / pop_size * 1e3:.1f} ms per member",
+          flush=True)
 
     weights = {n: jnp.asarray(np.random.default_rng(1).normal(size=t.n_samples))
                for n, t in exp.trials.items()}
@@ -144,7 +191,7 @@ def main():
         return sum(jnp.mean(weights[n] * preds[n].delta) for n in preds)
 
     vg = jax.value_and_grad(loss)
-    f_d = jax.jit(lambda q: jax.lax.map(vg, q, batch_size=args.batch))
+    f_d = jax.jit(lambda q: map_population(vg, q, batch_size=args.batch))
     t0 = time.perf_counter()
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
@@ -173,6 +220,7 @@ def main():
     result = {
         "config": {"Ts": Ts, "duration_s": duration, "trials": 14, "population": pop_size,
                    "batch_size": args.batch, "devices": jax.device_count(),
+                   "baseline_openblas_threads": _USER_OPENBLAS or os.cpu_count(),
                    "machine": platform.processor() or platform.machine(),
                    "jax": jax.__version__},
         "a_scipy_baseline_s": t_a,

@@ -2,9 +2,14 @@
 
 import os
 
-# Single-threaded Eigen kernels: at these matrix sizes (n ~ 100-200) threads inside
-# each op gained nothing measurable and made timings noisier. Set before the backend
-# starts, and only where the user has not chosen otherwise.
+# CPU threads. jaxlib's LAPACK calls (LU solves) go to scipy's OpenBLAS, whose idle
+# worker threads spin: with them one busy process kept both cores busy, and two JAX
+# devices or processes ran no faster than one. Single-threaded OpenBLAS and Eigen
+# kernels, and one JAX device per core instead (a population is split over the
+# devices, simulate.map_population): measured 1.9x on two cores. Each is set only
+# where the user has not chosen otherwise, and must come before OpenBLAS and the JAX
+# backend start (import jaxdriver before scipy to get the OpenBLAS setting).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_cpu_multi_thread_eigen" not in _flags:
     os.environ["XLA_FLAGS"] = (_flags + " --xla_cpu_multi_thread_eigen=false").strip()
@@ -13,6 +18,12 @@ import jax  # noqa: E402
 
 # The model is ill-conditioned in float32 (Riccati solves at n ~ 200): float64 always.
 jax.config.update("jax_enable_x64", True)
+if ("xla_force_host_platform_device_count" not in _flags
+        and "JAX_NUM_CPU_DEVICES" not in os.environ):
+    try:
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    except RuntimeError:  # the backend is already running: keep its devices
+        pass
 
 from jaxdriver.boxjenkins import (  # noqa: E402
     BoxJenkinsModel,

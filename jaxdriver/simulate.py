@@ -52,6 +52,11 @@ from jaxdriver.plant import (
 )
 from jaxdriver.riccati import solve_stein
 
+try:
+    from jax.experimental.shard_map import shard_map as _shard_map
+except ImportError:  # newer JAX
+    _shard_map = jax.shard_map
+
 
 class TrialSignals(NamedTuple):
     """Recorded inputs of one trial, each ``(N,)``, and the world's response to the
@@ -499,20 +504,37 @@ def _bounds_covering(table: dict, experiment: Experiment) -> dict:
     return bounds
 
 
-def map_population(fn, params, *args, batch_size: int = 8):
+def map_population(fn, params, *args, batch_size: int = 2):
     """``fn(member, *args)`` for each member of a population (``params`` with a leading
-    population axis on every leaf), results stacked along axis 0. Members run
-    ``batch_size`` at a time, vmapped, to bound memory; ``args`` are shared. Pure: jit
-    and grad apply.
+    population axis on every leaf), results stacked along axis 0.
 
-    (Splitting the population over several JAX CPU devices was tried: with jax 0.6 the
-    devices ran one after the other, no faster.)
+    The population is split evenly over the local devices (on the CPU one per core,
+    which ``jaxdriver`` sets up at import); on each device members run ``batch_size``
+    at a time, vmapped, to bound memory. ``args`` are shared by all members. Pure: jit
+    and grad apply.
     """
-    return jax.lax.map(lambda m: fn(m, *args), params, batch_size=batch_size)
+    size = jax.tree.leaves(params)[0].shape[0]
+    devices = jax.local_devices()[: max(1, min(len(jax.local_devices()), size))]
+    per_device = -(-size // len(devices))
+    pad = per_device * len(devices) - size
+    if pad:  # copies of the last member fill the last device; dropped below
+        params = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]),
+                              params)
+
+    def local(q, *a):
+        return jax.lax.map(lambda m: fn(m, *a), q, batch_size=min(batch_size, per_device))
+
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
+        spec = jax.sharding.PartitionSpec
+        local = _shard_map(local, mesh=mesh, in_specs=(spec("pop"),) + (spec(),) * len(args),
+                           out_specs=spec("pop"), check_rep=False)
+    out = local(params, *args)
+    return jax.tree.map(lambda x: x[:size], out) if pad else out
 
 
 def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
-                       batch_size: int = 8) -> dict[str, Prediction]:
+                       batch_size: int = 2) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
     population axis (see ``map_population``)."""
     return map_population(predict_experiment, params, prepared, batch_size=batch_size)

@@ -13,7 +13,7 @@ from helpers import OTHER, TS, forcing, noise_rms_jit, predict_jit, reference_ar
 
 from jaxdriver.experiment import PARAM_NAMES, SEARCH_BOUNDS, TABLE5, DriverParams
 from jaxdriver.plant import Sizes
-from jaxdriver.simulate import _loop, markov_rows, series_inverse
+from jaxdriver.simulate import _loop, map_population, markov_rows, series_inverse
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
 
@@ -132,6 +132,19 @@ def test_vmap_equals_loop():
         assert np.abs(np.asarray(batched.delta[i]) - one.delta).max() <= 1e-8 * (
             np.abs(np.asarray(one.delta)).max() + 1e-300)
     assert bool(np.all(batched.ok))
+
+
+def test_population_split_over_devices_equals_the_loop():
+    """map_population pads an uneven population over the devices and drops the pad."""
+    _, cond, sig, kind = setup("A1", 300)
+    pop = random_params(3, seed=2)
+    out = jax.jit(lambda q: map_population(
+        lambda m: predict_jit(m, cond, sig, kind, TS), q, batch_size=2))(pop)
+    assert out.delta.shape == (3, 300)
+    for i in range(3):
+        one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
+        assert np.abs(np.asarray(out.delta[i]) - one.delta).max() <= 1e-8 * (
+            np.abs(np.asarray(one.delta)).max())
 
 
 def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
