@@ -49,6 +49,7 @@ from jaxdriver.metrics import vaf  # noqa: E402
 from jaxdriver.riccati import kalman_gain, lqr_gain, solve_dare  # noqa: E402
 from jaxdriver.simulate import (  # noqa: E402
     generate_experiment,
+    map_population,
     noise_rms,
     predict,
     predict_experiment,
@@ -82,6 +83,7 @@ __all__ = [
     "noise_rms",
     "predict",
     "predict_experiment",
+    "map_population",
     "predict_population",
     "predict_table",
     "prepare",

@@ -29,6 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.shard_map import shard_map as _shard_map
 
 from jaxdriver.experiment import (
     SEARCH_BOUNDS,
@@ -51,11 +52,6 @@ from jaxdriver.plant import (
     world_model,
 )
 from jaxdriver.riccati import solve_stein
-
-try:
-    from jax.experimental.shard_map import shard_map as _shard_map
-except ImportError:  # newer JAX
-    _shard_map = jax.shard_map
 
 
 class TrialSignals(NamedTuple):
