@@ -6,7 +6,8 @@ import os
 # worker threads spin: with them one busy process kept both cores busy, and two JAX
 # devices or processes ran no faster than one. Single-threaded OpenBLAS and Eigen
 # kernels, and one JAX device per core instead (a population is split over the
-# devices, simulate.map_population): measured 1.9x on two cores. Each is set only
+# devices, simulate.map_population): per population member, benchmarks/forward.py
+# went from 1.36 s to 0.78 s on two cores. Each is set only
 # where the user has not chosen otherwise, and must come before OpenBLAS and the JAX
 # backend start (import jaxdriver before scipy to get the OpenBLAS setting).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
