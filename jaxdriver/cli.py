@@ -1,6 +1,6 @@
 """The ``jaxdriver`` command.
 
-    jaxdriver demo [--out DIR]                   the built-in study (synthetic data)
+    jaxdriver demo [--out DIR] [--seed N] [--trials A1,A7]   the built-in study
     jaxdriver generate OUT_DIR [--params P.json] [--trials A1,A7] [--seed N]
                        [--duration 120] [--Ts 0.01] [--noise/--no-noise]
     jaxdriver simulate EXP_DIR --params P.json --out OUT_DIR [--Ts TS]
@@ -12,6 +12,7 @@ Bad input gives one line naming the file and the problem, exit status 2.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -127,13 +128,22 @@ def cmd_bj(args) -> None:
 
 
 def cmd_demo(args) -> None:
+    """The built-in study on synthetic data: generate the 14 trials with Table 5, predict
+    them with the same parameters, and fit the Box-Jenkins bound of each."""
     out = Path(args.out)
-    exp_dir, sim_dir = out / "experiment", out / "simulation"
-    cmd_generate(argparse.Namespace(out_dir=exp_dir, params=None, trials=None, seed=args.seed,
-                                    duration=120.0, Ts=TS_DEFAULT, noise=True))
+    exp_dir, sim_dir, bj_dir = out / "experiment", out / "simulation", out / "boxjenkins"
+    cmd_generate(argparse.Namespace(out_dir=exp_dir, params=None, trials=args.trials,
+                                    seed=args.seed, duration=120.0, Ts=TS_DEFAULT, noise=True))
     params_file = out / "table5.json"
     io.write_files(out, {"table5.json": io.json_text(TABLE5)})
     cmd_simulate(argparse.Namespace(exp_dir=exp_dir, params=params_file, out=sim_dir, Ts=None))
+    cmd_bj(argparse.Namespace(exp_dir=exp_dir, out=bj_dir))
+    sim = json.loads((sim_dir / "summary.json").read_text())["trials"]
+    bj = json.loads((bj_dir / "summary.json").read_text())["trials"]
+    print("\nvalidation window (90-115 s): model with Table 5 vs the Box-Jenkins bound")
+    for name in bj:
+        print(f"{name:>4}  model {sim[name]['vaf_val']:6.2f} %   "
+              f"bound {bj[name]['vaf_val']:6.2f} %")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -166,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the built-in study on synthetic data")
     d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"))
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
     d.set_defaults(func=cmd_demo)
     return ap
 

@@ -187,3 +187,15 @@ def test_bj_without_measured_steering_is_one_clear_line(preview_experiment, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "trial A9 has no measured 'delta' column" in err[0], err
     assert not out.exists()
+
+
+def test_demo_runs_the_study(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--trials", "A9,A13"]) == 0
+    for sub in ("experiment", "simulation", "boxjenkins"):
+        assert (out / sub / "A13.csv" if sub != "boxjenkins" else out / sub / "A13.json").exists()
+    bj = json.loads((out / "boxjenkins" / "summary.json").read_text())["trials"]
+    sim = json.loads((out / "simulation" / "summary.json").read_text())["trials"]
+    assert set(bj) == set(sim) == {"A9", "A13"}
+    printed = capsys.readouterr().out
+    assert "Box-Jenkins bound" in printed and "A13  model" in printed
