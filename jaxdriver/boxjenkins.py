@@ -1101,9 +1101,9 @@ def fit_trial(
         candidates.append(delays)
     # Leads: fit on inputs advanced by `lead` samples, delays shifted to >= 0.
     lead = [max(0, -min(c)) for c in candidates]
-    columns = [_delay(x, -s) for x, s in zip(columns, lead)]
     shifted = [[k + s for k in c] for c, s in zip(candidates, lead)]
     U = np.stack(columns, axis=1)
+    U_fit = np.stack([_delay(x, -s) for x, s in zip(columns, lead)], axis=1)
     id_mask = window_mask(t, ID_WINDOW)
     if not np.any(id_mask):
         raise ValueError(
@@ -1115,7 +1115,7 @@ def fit_trial(
     burn_in = max(start, structure.max_lag([max(c) for c in shifted]))
     model = fit_box_jenkins_delays(
         delta[:stop],
-        U[:stop],
+        U_fit[:stop],
         nb=order,
         nc=order,
         nd=order,
@@ -1124,7 +1124,6 @@ def fit_trial(
         burn_in=burn_in,
     )
     model = dataclasses.replace(model, nk=tuple(k - s for k, s in zip(model.nk, lead)))
-    U = np.stack([_as_signal(n, forcing[n]) for n in names], axis=1)
     sim = model.simulate(U)
     val_mask = window_mask(t, VAL_WINDOW)
     summary = {

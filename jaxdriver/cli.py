@@ -56,7 +56,7 @@ def cmd_generate(args) -> None:
 
 
 def _decimate(exp: Experiment, Ts: float | None, path) -> Experiment:
-    if Ts is None or abs(Ts - exp.Ts) <= 1e-12 * exp.Ts:
+    if Ts is None:
         return exp
     try:
         return exp.decimated(Ts)
