@@ -8,8 +8,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxdriver.plant import DriverModel, Sizes, lqr_states
-from jaxdriver.riccati import kalman_gain, lqr_gain
+from jaxdriver.plant import (
+    CONTROLLED_STATES,
+    FILTER_STATES,
+    DriverModel,
+    Sizes,
+    register_states,
+)
+from jaxdriver.riccati import kalman_gain, solve_dare
 
 
 class DriverGains(NamedTuple):
@@ -34,15 +40,57 @@ class DriverGains(NamedTuple):
     ok: jnp.ndarray
 
 
+def preview_lqr_gain(model: DriverModel, q_delta, sizes: Sizes):
+    """LQR gain (eq. 2, ``q_e = 1``) on the real-time state, split by structure.
+
+    The command moves only the vehicle and neuromuscular states ``c``; the forcing
+    filters ``f`` and the target register ``r`` evolve on their own, ``r`` as a shift
+    line fed by ``f``. The Riccati solution's ``cc`` block is then a 6-state DARE, and
+    the ``c x (f, r)`` block ``X_ce`` solves ``X_ce = Acl' (X_cc A_ce + X_ce A_e) +
+    C_c' C_e`` (``Acl`` the closed loop of the ``c`` part). Along the shift line that is
+    the classical preview recursion ``X_r[:, j] = Acl' X_r[:, j-1] + C_c' C_r[j]``; for
+    the 16 filter states a small Stein equation remains. The ``ee`` block is not needed
+    for the gain. Same gain as the DARE on the whole state, without its ``O(n^3)``.
+    Returns ``(K, ok)`` with ``K`` zero on the states the cost does not see.
+    """
+    n = model.Phi.shape[0]
+    c, f, r = CONTROLLED_STATES, FILTER_STATES, register_states(sizes)
+    Phi, e0 = model.Phi, model.e0
+    A_c, A_cf, F = Phi[jnp.ix_(c, c)], Phi[jnp.ix_(c, f)], Phi[jnp.ix_(f, f)]
+    B = model.Gam[c, 0]
+    C_c, C_f, C_r = e0[c], e0[f], e0[r]
+    sol = solve_dare(A_c, jnp.outer(B, B) / q_delta, jnp.outer(C_c, C_c))
+    X = sol.X
+    S = q_delta + B @ X @ B
+    K_c = (B @ X @ A_c) / S
+    Acl = A_c - jnp.outer(B, K_c)
+
+    # Register columns, newest last: X_r[:, j] = Acl' X_r[:, j-1] + C_c C_r[j].
+    def column(x, cr):
+        x = Acl.T @ x + C_c * cr
+        return x, x
+
+    _, X_r = jax.lax.scan(column, jnp.zeros(c.size), C_r)  # (n_reg, 6)
+    X_r = X_r.T
+    # The register's newest entry is fed by the filters: X_r A_e has X_r[:, -1] Rin there.
+    R_in = Phi[jnp.ix_(r[-1:], f)] if r.size else jnp.zeros((1, f.size))
+    from_reg = jnp.outer(X_r[:, -1], R_in[0]) if r.size else jnp.zeros((c.size, f.size))
+    # Filter block: X_f = Acl' X_f F + Acl' (X A_cf + from_reg) + C_c C_f'  (row-major vec).
+    rhs = Acl.T @ (X @ A_cf + from_reg) + jnp.outer(C_c, C_f)
+    op = jnp.eye(c.size * f.size) - jnp.kron(Acl.T, F.T)
+    X_f = jnp.linalg.solve(op, rhs.reshape(-1)).reshape(c.size, f.size)
+    # K_e = S^-1 B' (X A_ce + X_ce A_e), A_e = [[F, 0], [R_in, shift]].
+    K_f = B @ (X @ A_cf + X_f @ F + from_reg) / S
+    K = jnp.zeros(n).at[c].set(K_c).at[f].set(K_f)
+    if r.size:
+        shifted = jnp.concatenate([jnp.zeros((c.size, 1)), X_r[:, :-1]], axis=1)
+        K = K.at[r].set(B @ shifted / S)
+    return K, sol.ok
+
+
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:
     n = model.Phi.shape[0]
-    # LQR (eq. 2, q_e = 1) on the states upstream of the cost; zero gain elsewhere.
-    idx = lqr_states(sizes)
-    Phi_s = model.Phi[jnp.ix_(idx, idx)]
-    B_s = model.Gam[idx, :1]
-    e0 = model.e0[idx]
-    K_s, ok_lqr = lqr_gain(Phi_s, B_s, jnp.outer(e0, e0), jnp.reshape(q_delta, (1, 1)))
-    K = jnp.zeros(n).at[idx].set(K_s[0])
+    K, ok_lqr = preview_lqr_gain(model, q_delta, sizes)
 
     M, _, ok_kf = kalman_gain(model.Phi, model.Gam, model.Qn, model.H, model.precision)
     IMH = jnp.eye(n) - M @ model.H

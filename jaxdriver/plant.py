@@ -59,9 +59,12 @@ FT = slice(22, 26)
 N_PLANT = 26
 # Sensed signals, in the order of the lag-1 block.
 SIG_Y, SIG_PSI, SIG_A, SIG_W = range(4)
-# States that the LQR acts through: the canals and otoliths affect neither the
-# vehicle nor the cost, so their gains are zero.
-LQR_PLANT_STATES = np.r_[0:6, 10:26]
+# The LQR's split of the state (lqg.py): the states the command moves (vehicle and
+# neuromuscular), and the exogenous states that move them or the cost but evolve on
+# their own (forcing filters; the target register, register_states). The canals,
+# otoliths and lag lines affect neither the vehicle nor the cost: their gains are zero.
+CONTROLLED_STATES = np.r_[0:6]
+FILTER_STATES = np.r_[10:26]
 
 _FRAC_EPS = 1e-9  # tolerance for reading T/Ts as an integer when sizing arrays
 _SNAP = 1e-9  # samples: a delay this close to an integer is on the grid
@@ -387,8 +390,7 @@ def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
                        jnp.asarray(npts))
 
 
-def lqr_states(sizes: Sizes) -> np.ndarray:
-    """Indices of the states the LQR acts through (vehicle, neuromuscular, forcing
-    filters, register); the sensors and lag lines are downstream of the cost."""
-    reg0 = N_PLANT + 4 + 2 * sizes.n_long
-    return np.concatenate([LQR_PLANT_STATES, reg0 + np.arange(sizes.n_reg)])
+def register_states(sizes: Sizes) -> np.ndarray:
+    """Indices of the target register: entry ``j`` shifts to ``j - 1`` each step and the
+    last is fed by the target filter (``driver_model``)."""
+    return N_PLANT + 4 + 2 * sizes.n_long + np.arange(sizes.n_reg)

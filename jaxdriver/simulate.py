@@ -8,8 +8,8 @@ command and all signals zero before ``k = 0``:
     c = kappa~ * c + q,        q(k) = kappa0 x_hat(k - D | k - D)   (filter-then-predict)
     q = r_c * c(. - D - 1) + sum_ch alpha_ch[r_ch * world_ch] + alpha_v[target term]
 
-where ``r_ch(t) = kappa0 A_bar^t M_ch`` are the estimator's Markov parameters (rows
-``kappa0 A_bar^t`` built by doubling: one matrix product per power of two),
+where ``r_ch(t) = kappa0 A_bar^t M_ch`` are the estimator's Markov parameters (baby
+steps ``kappa0 A_bar^i`` times giant steps ``A_bar^(jb) M_ch``, matrix products),
 ``world_ch`` the world's responses to ``c`` and to the recorded forcing, and
 ``alpha_v, alpha_e`` the fractional visual and vestibular delays. The scalar loop is
 solved exactly as a power series: ``c = (1 - l)^-1 e`` by Newton's iteration with FFT
@@ -87,8 +87,8 @@ def trial_signals(cond: Conditions, f_t, f_v, f_v_dot, f_w, Ts: float) -> TrialS
 # Sequence tools.
 
 
-def markov_rows(C, A, N: int):
-    """``C A^t`` for ``t = 0..N-1`` by doubling, shaped ``(N,) + C.shape``."""
+def _rows_and_power(C, A, N: int):
+    """``(C A^t for t < N, A^L)`` by doubling, ``L`` the largest power of two ``<= N``."""
     R = C[None]
     P = A
     L = 1
@@ -98,7 +98,29 @@ def markov_rows(C, A, N: int):
         L *= 2
     if L < N:
         R = jnp.concatenate([R, R[: N - L] @ P])
-    return R
+    return R, P
+
+
+def markov_sequence(C, A, B, N: int):
+    """Markov parameters ``C A^t B`` for ``t = 0..N-1``, shaped ``(N, p, k)``.
+
+    Baby steps times giant steps: ``C A^(jb + i) B = (C A^i)(A^(jb) B)`` with ``b`` a
+    power of two near ``sqrt(N k)``. The rows ``C A^i`` (``i < b``, by doubling) and
+    the columns ``A^(jb) B`` (``j < N/b``) cost ``~2 (b + N k / b) n^2`` flops instead
+    of the ``2 N n^2`` of all rows ``C A^t``; one matrix product joins them.
+    """
+    p, k = C.shape[0], B.shape[1]
+    b = 1 << max(0, round(math.log2(math.sqrt(N * k))))
+    b = min(b, 1 << (N.bit_length() - 1))
+    rows, Ab = _rows_and_power(C, A, b)  # (b, p, n), A^b
+    J = -(-N // b)
+
+    def giant(Y, _):
+        return Ab @ Y, Y
+
+    _, cols = jax.lax.scan(giant, B, None, length=J)  # (J, n, k)
+    out = jnp.einsum("ipn,jnk->jipk", rows, cols)
+    return out.reshape(J * b, p, k)[:N]
 
 
 def fft_size(n: int) -> int:
@@ -201,7 +223,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     world = world_model(cond, p.w_nm, p.z_nm, Ts)
 
     # World responses to a command impulse: outputs at t >= 1 are C A^(t-1) B_u.
-    rows_w = markov_rows(world.C, world.A, N - 1) @ world.B[:, 0]
+    rows_w = markov_sequence(world.C, world.A, world.B[:, :1], N - 1)[:, :, 0]
     h_u = jnp.concatenate([jnp.zeros((1, 5)), rows_w])  # (N, 5): y, psi, a_ve, w_ve, delta
 
     n_prev = sizes.n_prev
@@ -220,8 +242,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
         F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
         w0, x_corr, anticausal = _target_terms(model, gains, kind, F0, N)
         cols += [w0, x_corr]
-    rows = markov_rows(gains.kappa0, gains.A_bar, N)  # (N, n)
-    R = rows @ jnp.stack(cols, axis=1)
+    R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
 
     L = fft_size(2 * (N + S) + sizes.d_max + 4)
     k = jnp.arange(L // 2 + 1)

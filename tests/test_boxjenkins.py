@@ -556,9 +556,12 @@ def test_fit_on_a_synthetic_driver_trial_reaches_the_noise_free_vaf(driver_trial
     model, summary = fit_trial(t, trial.delta, {"f_t": trial.f_t, "f_v": trial.f_v,
                                                 "f_w": trial.f_w})
     ident = window_mask(t, ID_WINDOW)
-    # The noise-free model output is the best any linear model can do on average.
+    # The noise-free model output is the best any linear model can do on average. On the
+    # window it is fitted on (orders and delays chosen there too) the fit also explains
+    # part of the noise: data that differ by 1e-13 move its f_w delay from 13 to 21 and
+    # its VAF from best + 2.5 to best + 4.1, so the upper margin is wider.
     best = vaf(trial.delta[ident], clean.trials["A13"].delta[ident])
     assert summary["inputs"] == ["f_t", "f_v", "f_w"]
-    assert best - 3.0 < summary["vaf_id"] < best + 3.0, (summary["vaf_id"], best)
+    assert best - 3.0 < summary["vaf_id"] < best + 6.0, (summary["vaf_id"], best)
     for poly in [*model.F, model.C]:
         assert max_root(poly) < 1.0

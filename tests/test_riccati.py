@@ -63,7 +63,7 @@ def test_kalman_matches_scipy_and_control(seed):
     assert max(abs(np.linalg.eigvals(A - A @ np.asarray(M) @ C))) < 1
 
 
-@pytest.mark.parametrize("trial", ["A7", "A10"])
+@pytest.mark.parametrize("trial", ["A7", "A1", "A10"])
 def test_driver_plant_gains_match_scipy(trial):
     p, cond, sig, kind = setup(trial, 100)
     model = jax.tree.map(np.asarray, driver_model(p, cond, kind, TS))

@@ -13,7 +13,7 @@ from helpers import OTHER, TS, forcing, noise_rms_jit, predict_jit, reference_ar
 
 from jaxdriver.experiment import PARAM_NAMES, SEARCH_BOUNDS, TABLE5, DriverParams
 from jaxdriver.plant import Sizes
-from jaxdriver.simulate import _loop, map_population, markov_rows, series_inverse
+from jaxdriver.simulate import _loop, map_population, markov_sequence, series_inverse
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
 
@@ -173,9 +173,12 @@ def test_sequence_tools():
     rng = np.random.default_rng(0)
     A = 0.3 * rng.normal(size=(5, 5))
     C = rng.normal(size=(2, 5))
-    R = np.asarray(markov_rows(jnp.asarray(C), jnp.asarray(A), 37))
-    assert all(np.allclose(R[t], C @ np.linalg.matrix_power(A, t), rtol=1e-12, atol=1e-14)
-               for t in range(37))
+    B = np.random.default_rng(1).normal(size=(5, 3))
+    for N in (1, 2, 37, 64, 300):  # below, at and between the baby-step block sizes
+        R = np.asarray(markov_sequence(jnp.asarray(C), jnp.asarray(A), jnp.asarray(B), N))
+        assert R.shape == (N, 2, 3)
+        assert all(np.allclose(R[t], C @ np.linalg.matrix_power(A, t) @ B, rtol=1e-12,
+                               atol=1e-14) for t in range(N))
     a = np.concatenate([[1.0], 0.5 * rng.normal(size=299) * 0.9 ** np.arange(299)])
     g = np.asarray(series_inverse(jnp.asarray(a), 300))
     assert np.abs(np.convolve(a, g)[:300] - np.eye(1, 300)[0]).max() < 1e-12
