@@ -182,21 +182,12 @@ class Prediction(NamedTuple):
     ok: jnp.ndarray  # bool: Riccati solves converged, result finite
 
 
-def _target_terms(model: DriverModel, gains: DriverGains, kind: TrialKind, F0, N: int):
+def _target_terms(gains: DriverGains, kind: TrialKind, F0):
     """Columns whose Markov sequences make the look-ahead filter and its start-up
     correction, plus its anticausal taps ``G(-s) = kappa0 w_s``."""
     n_prev = kind.sizes.n_prev
-    S = n_prev - 1
     MT = gains.M[:, :n_prev]
     A = gains.A_bar
-
-    # w_s = sum_{n >= s} A^(n-s) M_n, by Horner from the farthest point.
-    def horner(w, m_s):
-        w = A @ w + m_s
-        return w, w
-
-    _, ws = jax.lax.scan(horner, jnp.zeros(A.shape[0]), MT.T[::-1])
-    ws = ws[::-1]  # ws[s] = w_s
     # Preview points seen before the first measurement: x_corr = sum_{s>=1} A^s m_s,
     # m_s = sum_{n >= s} M_n F0(n - s).
     n = jnp.arange(n_prev)
@@ -204,12 +195,17 @@ def _target_terms(model: DriverModel, gains: DriverGains, kind: TrialKind, F0, N
     TF = jnp.where(lag >= 0, F0[jnp.clip(lag, 0, n_prev - 1)], 0.0)
     m = MT @ TF
 
-    def corr(x, m_s):
-        return A @ (x + m_s), None
+    # One Horner pass from the farthest point for both: w_s = sum_{n >= s} A^(n-s) M_n,
+    # and u = sum_{s >= 0} A^s m_s, so that x_corr = u - m_0.
+    def horner(wu, inputs):
+        wu = A @ wu + inputs
+        return wu, wu[:, 0]
 
-    x_corr, _ = jax.lax.scan(corr, jnp.zeros(A.shape[0]), m.T[1:][::-1])
+    wu, ws = jax.lax.scan(horner, jnp.zeros((A.shape[0], 2)),
+                          jnp.stack([MT.T, m.T], axis=2)[::-1])
+    ws = ws[::-1]  # ws[s] = w_s
+    x_corr = wu[:, 1] - m[:, 0]
     anticausal = ws[1:][::-1] @ gains.kappa0  # G(-S) .. G(-1)
-    del S, N
     return ws[0], x_corr, anticausal
 
 
@@ -240,7 +236,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     if kind.has_target:
         _, T_t = effective_preview(kind.uses_preview, p)
         F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
-        w0, x_corr, anticausal = _target_terms(model, gains, kind, F0, N)
+        w0, x_corr, anticausal = _target_terms(gains, kind, F0)
         cols += [w0, x_corr]
     R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
 
