@@ -43,7 +43,6 @@ from jaxdriver.forcing import generate_forcing
 from jaxdriver.lqg import DriverGains, driver_gains
 from jaxdriver.plant import (
     Conditions,
-    DriverModel,
     TrialKind,
     driver_model,
     effective_preview,
