@@ -72,15 +72,18 @@ def preview_lqr_gain(model: DriverModel, q_delta, sizes: Sizes):
 
     _, X_r = jax.lax.scan(column, jnp.zeros(c.size), C_r)  # (n_reg, 6)
     X_r = X_r.T
-    # The register's newest entry is fed by the filters: X_r A_e has X_r[:, -1] Rin there.
-    R_in = Phi[jnp.ix_(r[-1:], f)] if r.size else jnp.zeros((1, f.size))
-    from_reg = jnp.outer(X_r[:, -1], R_in[0]) if r.size else jnp.zeros((c.size, f.size))
+    # X_ce A_e, filter columns: X_f F + X_r R_in, where R_in feeds only the register's
+    # newest entry from the filters.
+    from_reg = jnp.zeros((c.size, f.size))
+    if r.size:
+        from_reg = jnp.outer(X_r[:, -1], Phi[r[-1], f])
     # Filter block: X_f = Acl' X_f F + Acl' (X A_cf + from_reg) + C_c C_f'  (row-major vec).
-    rhs = Acl.T @ (X @ A_cf + from_reg) + jnp.outer(C_c, C_f)
+    known = X @ A_cf + from_reg
+    rhs = Acl.T @ known + jnp.outer(C_c, C_f)
     op = jnp.eye(c.size * f.size) - jnp.kron(Acl.T, F.T)
     X_f = jnp.linalg.solve(op, rhs.reshape(-1)).reshape(c.size, f.size)
     # K_e = S^-1 B' (X A_ce + X_ce A_e), A_e = [[F, 0], [R_in, shift]].
-    K_f = B @ (X @ A_cf + X_f @ F + from_reg) / S
+    K_f = B @ (known + X_f @ F) / S
     K = jnp.zeros(n).at[c].set(K_c).at[f].set(K_f)
     if r.size:
         shifted = jnp.concatenate([jnp.zeros((c.size, 1)), X_r[:, :-1]], axis=1)

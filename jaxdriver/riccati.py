@@ -54,7 +54,7 @@ def _sda(A, G, H):
     def body(state):
         k, Ak, Gk, Hk, _ = state
         # The inverse and two products, not a solve with 2n right-hand sides: XLA's CPU
-        # triangular solves run at a third of its matrix-product speed, so this step is
+        # triangular solves run at about half its matrix-product speed, so this step is
         # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
         # residuals and the scipy comparisons keep the same digits.)
         Winv = jnp.linalg.inv(eye + Gk @ Hk)

@@ -86,17 +86,13 @@ def trial_signals(cond: Conditions, f_t, f_v, f_v_dot, f_w, Ts: float) -> TrialS
 # Sequence tools.
 
 
-def _rows_and_power(C, A, N: int):
-    """``(C A^t for t < N, A^L)`` by doubling, ``L`` the largest power of two ``<= N``."""
+def _rows_and_power(C, A, b: int):
+    """``(C A^i for i < b, A^b)`` by doubling, ``b`` a power of two."""
     R = C[None]
     P = A
-    L = 1
-    while 2 * L <= N:
+    while R.shape[0] < b:
         R = jnp.concatenate([R, R @ P])
         P = P @ P
-        L *= 2
-    if L < N:
-        R = jnp.concatenate([R, R[: N - L] @ P])
     return R, P
 
 
