@@ -8,7 +8,14 @@ import jax
 import numpy as np
 
 import jaxdriver  # noqa: F401  (float64)
-from jaxdriver.experiment import TABLE5, TRIALS, DriverParams, params_for_vehicle
+from jaxdriver.experiment import (
+    PARAM_NAMES,
+    SEARCH_BOUNDS,
+    TABLE5,
+    TRIALS,
+    DriverParams,
+    params_for_vehicle,
+)
 from jaxdriver.plant import Conditions, TrialKind
 from jaxdriver.simulate import noise_rms, predict, trial_signals
 
@@ -59,3 +66,14 @@ def reference_args(trial: str, table=TABLE5):
     spec = TRIALS[trial]
     veh = dataclasses.asdict(spec.vehicle)
     return resolved(table, trial), veh, spec.W_t, spec.W_v, spec.W_w, spec.preview
+
+
+def random_params(n, seed):
+    """n parameter sets drawn across the search box (noise amplitudes and the cost
+    weight log-uniformly)."""
+    rng = np.random.default_rng(seed)
+    vals = {k: rng.uniform(*SEARCH_BOUNDS[k], size=n) for k in PARAM_NAMES}
+    for k in ("q_delta", "V_a", "V_w", "V_p", "W"):  # log-uniform scales
+        lo, hi = SEARCH_BOUNDS[k]
+        vals[k] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=n))
+    return DriverParams.make(**vals)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from helpers import TS, setup
+from helpers import TS, random_params, setup
 
 from jaxdriver.lqg import driver_gains
 from jaxdriver.plant import driver_model
@@ -90,6 +90,39 @@ def test_driver_plant_gains_match_scipy(trial):
     K = np.linalg.solve(float(p.q_delta) + Bu.T @ X @ Bu, Bu.T @ X @ model.Phi)[0]
     assert rel(gains.K, K) < 1e-9
     assert max(abs(np.linalg.eigvals(model.Phi - np.outer(Bu[:, 0], np.asarray(gains.K))))) < 1
+
+
+def test_driver_plant_filter_is_stable_across_the_search_box():
+    """The Kalman DARE on the driver plant, for parameter sets across the search box
+    (some of them ill-conditioned: precise canals, cheap steering): the residual is at
+    rounding, and data perturbed at rounding level (1e-15) move the solution by less
+    than 1e-10 (SDA: ~4e-12). A solver that gives up the doubling's stability fails
+    this although its residuals look fine: one that truncated the doubled matrix to
+    its slow subspace and finished on a small DARE (1.7x faster) moved by 0.7-3e-9."""
+    _, cond, _, kind = setup("A1", 10)
+    pop = random_params(8, seed=3)
+
+    def inputs(p):
+        m = driver_model(p, cond, kind, TS)
+        return m.Phi.T, (m.H.T * m.precision) @ m.H, m.Gam @ m.Qn @ m.Gam.T
+
+    A, G, H = jax.vmap(inputs)(pop)
+    solve = jax.jit(jax.vmap(lambda a, g, h: solve_dare(a, g, h).X))
+    X = np.asarray(solve(A, G, H))
+    rng = np.random.default_rng(0)
+
+    def perturb(M, symmetric=False):
+        E = rng.normal(size=M.shape)
+        if symmetric:
+            E = E + np.swapaxes(E, 1, 2)
+        return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
+
+    Xp = np.asarray(solve(perturb(A), perturb(G, True), perturb(H, True)))
+    for i in range(len(X)):
+        scale = np.linalg.norm(X[i])
+        res = np.asarray(riccati_map(jnp.asarray(X[i]), A[i], G[i], H[i])) - X[i]
+        assert np.linalg.norm(res) < 1e-12 * scale
+        assert np.linalg.norm(Xp[i] - X[i]) < 1e-10 * scale
 
 
 def test_gradient_matches_finite_differences():

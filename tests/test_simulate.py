@@ -9,9 +9,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import OTHER, TS, forcing, noise_rms_jit, predict_jit, reference_args, setup
+from helpers import (
+    OTHER,
+    TS,
+    forcing,
+    noise_rms_jit,
+    predict_jit,
+    random_params,
+    reference_args,
+    setup,
+)
 
-from jaxdriver.experiment import PARAM_NAMES, SEARCH_BOUNDS, TABLE5, DriverParams
+from jaxdriver.experiment import PARAM_NAMES, TABLE5
 from jaxdriver.plant import Sizes
 from jaxdriver.simulate import _loop, map_population, markov_sequence, series_inverse
 
@@ -109,15 +118,6 @@ def test_gradient_matches_finite_differences(off_grid):
             fd = (-3 * at(0.0) + 4 * at(h) - at(2 * h)) / (2 * h)
         g = float(getattr(grad, name))
         assert abs(g - fd) <= 1e-5 * abs(fd) + 1e-9, (name, g, fd)
-
-
-def random_params(n, seed):
-    rng = np.random.default_rng(seed)
-    vals = {k: rng.uniform(*SEARCH_BOUNDS[k], size=n) for k in PARAM_NAMES}
-    for k in ("q_delta", "V_a", "V_w", "V_p", "W"):  # log-uniform scales
-        lo, hi = SEARCH_BOUNDS[k]
-        vals[k] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=n))
-    return DriverParams.make(**vals)
 
 
 def test_vmap_equals_loop():
