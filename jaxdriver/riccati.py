@@ -13,6 +13,14 @@ The solve is jit/vmap-able; gradients come from the implicit function theorem (o
 Stein equation solved by Smith doubling), never from unrolling the iteration. A solve
 that fails returns ``ok = False`` and a finite ``X`` so that one bad member does not
 poison a vmapped batch.
+
+Measured and not taken (the Kalman DARE of a preview trial, n = 216, one core, 111 ms):
+the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
+float32 doubling, 6e-6 relative error before any refinement; and finishing on the slow
+subspace once the doubled matrix has lost rank (after 5-8 of the 15 steps the delay
+lines are flushed and ~23 modes remain; a 40-dimensional DARE then gives the rest),
+65 ms, but it amplifies rounding about 1000x on ill-conditioned parameter sets, which
+``test_driver_plant_filter_is_stable_across_the_search_box`` rejects.
 """
 
 from __future__ import annotations
