@@ -8,7 +8,10 @@ with the Table 5 parameters, side by side in one run:
   (d) jaxdriver value_and_grad of a scalar loss, per member of the population;
   (e) for reference, one parameter set at coarser sample times (the recorded signals
       decimated, as ``jaxdriver simulate --Ts``) and the VAF of that prediction
-      against the Ts = 0.01 one, per trial (the smallest is reported).
+      against the Ts = 0.01 one, per trial (the smallest is reported);
+  (f) for reference, (c) again with the arrays sized for a narrower search box
+      (``prepare(..., bounds=NARROW)``): the fixed shapes, and so the cost, follow the
+      bounds on the delays and the preview time.
 
 Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
@@ -85,7 +88,11 @@ def experiment(duration, Ts, seed=0):
     return Experiment(Ts, trials)
 
 
-def population(size, seed=0):
+# (f): a narrower search box (delays 0.1-0.3 s, preview up to 1 s) around Table 5.
+NARROW = dict(SEARCH_BOUNDS, tau_vi=(0.1, 0.3), tau_ve=(0.1, 0.3), T_p=(0.1, 1.0))
+
+
+def population(size, seed=0, bounds=SEARCH_BOUNDS):
     """Table 5 perturbed within the search box, per vehicle."""
     rng = np.random.default_rng(seed)
     out = {}
@@ -93,7 +100,7 @@ def population(size, seed=0):
         base = params_for_vehicle(TABLE5, v)
         vals = {}
         for k, x in base.items():
-            lo, hi = SEARCH_BOUNDS[k]
+            lo, hi = bounds[k]
             vals[k] = np.clip(x * np.exp(0.1 * rng.normal(size=size)), lo, hi)
             if k == "T_t":
                 vals[k] = np.clip(x + 0.05 * rng.normal(size=size), lo, hi)
@@ -199,6 +206,19 @@ def main():
     print(f"(d) value_and_grad: {t_d:.2f} s total, {t_d / pop_size * 1e3:.1f} ms per member",
           flush=True)
 
+    # (f) the population with shapes sized for a narrower search box.
+    prep_f = prepare(exp, bounds=NARROW)
+    pop_f = population(pop_size, bounds=NARROW)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_c(pop_f, prep_f))
+    compile_f = time.perf_counter() - t0
+    t_f, _ = timed(lambda: f_c(pop_f, prep_f))
+    sizes_f = {g.kind.sizes.n_state for g in prep_f.groups}
+    sizes_c = {g.kind.sizes.n_state for g in prepared.groups}
+    print(f"(f) population, narrower box: {t_f / pop_size * 1e3:.1f} ms per member "
+          f"({t_a / (t_f / pop_size):.1f}x the baseline); state sizes {sorted(sizes_f)} "
+          f"instead of {sorted(sizes_c)}", flush=True)
+
     # (e) coarser sample times, one parameter set.
     coarse = {}
     for Ts_c in (0.02, 0.05):
@@ -237,6 +257,10 @@ def main():
         "ratio_a_over_c": t_a / (t_c / pop_size),
         "ratio_d_over_c": t_d / t_c,
         "e_coarse_Ts": coarse,
+        "f_narrow_box": {"bounds": {k: NARROW[k] for k in ("tau_vi", "tau_ve", "T_p")},
+                         "per_member_s": t_f / pop_size, "compile_s": compile_f,
+                         "ratio_a_over_f": t_a / (t_f / pop_size),
+                         "state_sizes": sorted(sizes_f), "default_state_sizes": sorted(sizes_c)},
     }
     print()
     print(f"{'':32s}{'seconds':>10s}{'a / x':>10s}")
