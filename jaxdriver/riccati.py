@@ -19,8 +19,13 @@ the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
 float32 doubling, 6e-6 relative error before any refinement; and finishing on the slow
 subspace once the doubled matrix has lost rank (after 5-8 of the 15 steps the delay
 lines are flushed and ~23 modes remain; a 40-dimensional DARE then gives the rest),
-65 ms, but it amplifies rounding about 1000x on ill-conditioned parameter sets, which
-``test_driver_plant_filter_is_stable_across_the_search_box`` rejects.
+65 ms, but with an orthonormal basis of that subspace it amplifies rounding about
+1000x on ill-conditioned parameter sets, which
+``test_driver_plant_filter_is_stable_across_the_search_box`` rejects. A basis of the
+doubled matrix's own columns (interpolative decomposition: it keeps the states'
+scaling, and G spans ten orders of magnitude) is stable, but matching plain doubling's
+residuals across the search box then takes one more full step and the remaining steps
+in low-rank form: 87 ms, too little for the code and the thinner margins.
 """
 
 from __future__ import annotations
