@@ -142,8 +142,7 @@ def baseline_in_child(exp):
 def _baseline_child(tmp):
     data = np.load(Path(tmp) / "in.npz")
     names = sorted({k.split(":")[0] for k in data.files if ":" in k}, key=lambda n: int(n[1:]))
-    trials = {n: TrialData(TRIALS[n], *(data[f"{n}:{k}"] for k in ("f_t", "f_v", "f_w",
-                                                                    "f_v_dot")))
+    trials = {n: TrialData(TRIALS[n], **{k: data[f"{n}:{k}"] for k in SIGNALS})
               for n in names}
     seconds, out = baseline(Experiment(float(data["Ts"]), trials))
     np.savez(Path(tmp) / "out.npz", seconds=seconds, **out)

@@ -393,4 +393,4 @@ def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
 def register_states(sizes: Sizes) -> np.ndarray:
     """Indices of the target register: entry ``j`` shifts to ``j - 1`` each step and the
     last is fed by the target filter (``driver_model``)."""
-    return N_PLANT + 4 + 2 * sizes.n_long + np.arange(sizes.n_reg)
+    return np.arange(sizes.n_state - sizes.n_reg, sizes.n_state)  # the last block
