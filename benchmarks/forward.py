@@ -153,7 +153,7 @@ def main():
         return _baseline_child(sys.argv[2])
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--batch", type=int, default=2, help="members vmapped at a time")
+    ap.add_argument("--batch", type=int, default=1, help="members vmapped at a time")
     ap.add_argument("--population", type=int, default=100)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
     args = ap.parse_args()

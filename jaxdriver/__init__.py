@@ -9,7 +9,9 @@ import os
 # devices, simulate.map_population): per population member, benchmarks/forward.py
 # went from 1.36 s to 0.78 s on two cores. Each is set only
 # where the user has not chosen otherwise, and must come before OpenBLAS and the JAX
-# backend start (import jaxdriver before scipy to get the OpenBLAS setting).
+# backend start (import jaxdriver before scipy to get the OpenBLAS setting). Under
+# jax 0.6's CPU runtime a large matrix product still uses both cores whatever the Eigen
+# flag says, so on product-bound work two devices gain less (README, Performance).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_cpu_multi_thread_eigen" not in _flags:

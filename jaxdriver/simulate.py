@@ -512,14 +512,16 @@ def _bounds_covering(table: dict, experiment: Experiment) -> dict:
     return bounds
 
 
-def map_population(fn, params, *args, batch_size: int = 2):
+def map_population(fn, params, *args, batch_size: int = 1):
     """``fn(member, *args)`` for each member of a population (``params`` with a leading
     population axis on every leaf), results stacked along axis 0.
 
     The population is split evenly over the local devices (on the CPU one per core,
-    which ``jaxdriver`` sets up at import); on each device members run ``batch_size``
-    at a time, vmapped, to bound memory. ``args`` are shared by all members. Pure: jit
-    and grad apply.
+    which ``jaxdriver`` sets up at import); on each device members run one at a time,
+    or ``batch_size`` at a time vmapped. One at a time is the default: vmapping two
+    members was ~15% slower per member in benchmarks/forward.py (batched linear algebra,
+    and a vmapped ``while_loop`` runs every member to the slowest one's iteration count).
+    ``args`` are shared by all members. Pure: jit and grad apply.
     """
     size = jax.tree.leaves(params)[0].shape[0]
     devices = jax.local_devices()[: max(1, min(len(jax.local_devices()), size))]
@@ -530,7 +532,8 @@ def map_population(fn, params, *args, batch_size: int = 2):
                               params)
 
     def local(q, *a):
-        return jax.lax.map(lambda m: fn(m, *a), q, batch_size=min(batch_size, per_device))
+        b = min(batch_size, per_device)
+        return jax.lax.map(lambda m: fn(m, *a), q, batch_size=b if b > 1 else None)
 
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
@@ -542,7 +545,7 @@ def map_population(fn, params, *args, batch_size: int = 2):
 
 
 def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
-                       batch_size: int = 2) -> dict[str, Prediction]:
+                       batch_size: int = 1) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
     population axis (see ``map_population``)."""
     return map_population(predict_experiment, params, prepared, batch_size=batch_size)

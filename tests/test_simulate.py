@@ -134,12 +134,14 @@ def test_vmap_equals_loop():
     assert bool(np.all(batched.ok))
 
 
-def test_population_split_over_devices_equals_the_loop():
-    """map_population pads an uneven population over the devices and drops the pad."""
+@pytest.mark.parametrize("batch_size", [1, 2])
+def test_population_split_over_devices_equals_the_loop(batch_size):
+    """map_population pads an uneven population over the devices and drops the pad;
+    members one at a time or vmapped in pairs."""
     _, cond, sig, kind = setup("A1", 300)
     pop = random_params(3, seed=2)
     out = jax.jit(lambda q: map_population(
-        lambda m: predict_jit(m, cond, sig, kind, TS), q, batch_size=2))(pop)
+        lambda m: predict_jit(m, cond, sig, kind, TS), q, batch_size=batch_size))(pop)
     assert out.delta.shape == (3, 300)
     for i in range(3):
         one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
