@@ -7,15 +7,19 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdriver.plant import (
     CONTROLLED_STATES,
     FILTER_STATES,
     DriverModel,
     Sizes,
+    core_states,
+    phi_times,
     register_states,
+    target_states,
 )
-from jaxdriver.riccati import kalman_gain, solve_dare
+from jaxdriver.riccati import current_gain, solve_dare
 
 
 class DriverGains(NamedTuple):
@@ -91,11 +95,80 @@ def preview_lqr_gain(model: DriverModel, q_delta, sizes: Sizes):
     return K, sol.ok
 
 
+def filter_covariance(model: DriverModel, sizes: Sizes):
+    """Steady-state prediction covariance ``P`` of the Kalman filter (§7) on the base-time
+    state, by reorganised innovations instead of a DARE on the whole state.
+
+    The more-delayed channel (lag ``r = rel_lag`` behind the other) is what the longer
+    lag line is for. Pair each of its measurements with the other channel's measurement
+    of the same time instead: that is a filter on the core state alone (plant, lag-1
+    copies, register; ``core_states``), whose DARE is the only one solved. At base time
+    ``t`` (measurements up to ``t - 1``) it stands at ``t - 1 - r``; ``r`` Riccati steps
+    with the less-delayed channel alone then bring it to ``t``, and carry the lag line
+    as they go. Same ``P`` as the DARE on the whole state, on every state that the
+    measurements or the command see; lag-line slots beyond the measured lag are left
+    out (zero), which changes neither. The target subsystem keeps the visual channel's
+    time: where that channel is the more delayed one it stands still after the first
+    step (it is independent of the rest but for the visual measurements).
+    Returns ``(P, ok)``.
+    """
+    n = model.Phi.shape[0]
+    core, target = core_states(sizes), target_states(sizes)
+    Phi, prec = model.Phi, model.precision
+    Q = model.Gam @ model.Qn @ model.Gam.T
+    Q_vehicle = model.Gam[:, :3] @ model.Qn[:3, :3] @ model.Gam[:, :3].T  # no target noise
+    cc = jnp.ix_(core, core)
+    Hc = model.H_aligned[:, core]
+    Gc = (Hc.T * prec) @ Hc
+    sol = solve_dare(Phi[cc].T, Gc, Q[cc])
+    Pc = sol.X
+    Pi_c = jnp.linalg.solve(jnp.eye(core.size) + Pc @ Gc, Pc)  # filtered at t - 1 - r
+    Pi = jnp.zeros((n, n)).at[cc].set(0.5 * (Pi_c + Pi_c.T))
+
+    # The less-delayed channel's rows (the same in H and H_aligned) and precisions.
+    visual = jnp.arange(prec.shape[0]) < prec.shape[0] - 2
+    H = model.H_aligned
+    w = jnp.where(jnp.where(model.visual_first, visual, ~visual), prec, 0.0)
+    in_target = np.zeros(n, bool)
+    in_target[target] = True
+    m = H.shape[0]
+
+    def predict(X, hold_target):
+        hold = jnp.asarray(in_target) & hold_target
+        Y = jnp.where(hold[:, None], X, phi_times(Phi, sizes, X))
+        # Phi (Phi X)' = Phi X Phi' for a symmetric X.
+        Y = jnp.where(hold[:, None], Y.T, phi_times(Phi, sizes, Y.T))
+        return Y + jnp.where(hold_target, Q_vehicle, Q)
+
+    def update(X):
+        # X H'(R + H X H')^-1 H X with R^-1 = diag(w) = X H' (I + w H X H')^-1 w H X:
+        # a zero precision is no measurement, and the slope there is the right one.
+        HX = H @ X
+        S = jnp.eye(m) + w[:, None] * (HX @ H.T)
+        X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
+        return 0.5 * (X + X.T)
+
+    hold_later = ~model.visual_first
+
+    # Rematerialised in the backward pass: otherwise each of the n_long slots keeps its
+    # n x n intermediates, taken or not.
+    @jax.checkpoint
+    def step(X, j):
+        X = jax.lax.cond(j < model.rel_lag, lambda x: predict(update(x), hold_later),
+                         lambda x: x, X)
+        return X, None
+
+    X = predict(Pi, jnp.asarray(False))
+    X, _ = jax.lax.scan(step, X, jnp.arange(sizes.n_long))
+    return X, sol.ok & jnp.all(jnp.isfinite(X))
+
+
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:
     n = model.Phi.shape[0]
     K, ok_lqr = preview_lqr_gain(model, q_delta, sizes)
 
-    M, _, ok_kf = kalman_gain(model.Phi, model.Gam, model.Qn, model.H, model.precision)
+    P, ok_kf = filter_covariance(model, sizes)
+    M = current_gain(P, model.H, model.precision)
     IMH = jnp.eye(n) - M @ model.H
     A_bar = IMH @ model.Phi
     B_bar = IMH @ model.Gam[:, 0]

@@ -131,7 +131,7 @@ class Sizes:
 
 class Conditions(NamedTuple):
     """A trial's numbers as arrays (vehicle of Table 1, amplitudes of Table 2), so that
-    trials of one kind can be stacked and vmapped."""
+    trials of one kind can be stacked and mapped over."""
 
     m: jnp.ndarray
     l_f: jnp.ndarray
@@ -269,6 +269,12 @@ class DriverModel(NamedTuple):
     i_e: jnp.ndarray
     f_e: jnp.ndarray
     n_points: jnp.ndarray  # float (m - 2,): preview index n of each visual row
+    # The same rows with both channels at lag 0 (only core states, ``core_states``), the
+    # integer lag of the more-delayed channel behind the other, and whether the visual
+    # channel is the less delayed one: the Kalman filter by channels (lqg.py) uses them.
+    H_aligned: jnp.ndarray  # (m, n)
+    rel_lag: jnp.ndarray  # int
+    visual_first: jnp.ndarray  # bool
 
 
 def admissible(p: DriverParams, kind: TrialKind, Ts: float):
@@ -360,18 +366,26 @@ def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
     # e_n(j) = ft~(j + n) - y(j) - n U Ts psi(j).
     npts = np.arange(sizes.n_prev, dtype=float)
     dist = veh.U * Ts * npts[:, None]
-    vis0 = -lag_row(SIG_Y, a)[None, :] - dist * lag_row(SIG_PSI, a)[None, :]
-    vis1 = -lag_row(SIG_Y, a + 1)[None, :] - dist * lag_row(SIG_PSI, a + 1)[None, :]
-    if nr > 0:
-        reg = jnp.zeros((sizes.n_prev, n))
-        reg0 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev) + 1].set(1.0)
-        reg1 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev)].set(1.0)
-        vis0, vis1 = vis0 + reg0, vis1 + reg1
-    vis = (1 - f_v) * vis0 + f_v * vis1
-    vest = jnp.stack([
-        (1 - f_e) * lag_row(sig, c) + f_e * lag_row(sig, c + 1) for sig in (SIG_A, SIG_W)
-    ])
-    H = jnp.concatenate([vis, vest])
+
+    def rows(a, c):
+        """Measurement rows with the visual channel ``a`` and the vestibular ``c`` base
+        steps behind (the register part is the same for every ``a``: the register is
+        laid out relative to the visual channel's time)."""
+        vis0 = -lag_row(SIG_Y, a)[None, :] - dist * lag_row(SIG_PSI, a)[None, :]
+        vis1 = -lag_row(SIG_Y, a + 1)[None, :] - dist * lag_row(SIG_PSI, a + 1)[None, :]
+        if nr > 0:
+            reg = jnp.zeros((sizes.n_prev, n))
+            reg0 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev) + 1].set(1.0)
+            reg1 = reg.at[np.arange(sizes.n_prev), REG + np.arange(sizes.n_prev)].set(1.0)
+            vis0, vis1 = vis0 + reg0, vis1 + reg1
+        vis = (1 - f_v) * vis0 + f_v * vis1
+        vest = jnp.stack([
+            (1 - f_e) * lag_row(sig, c) + f_e * lag_row(sig, c + 1) for sig in (SIG_A, SIG_W)
+        ])
+        return jnp.concatenate([vis, vest])
+
+    H = rows(a, c)
+    H_aligned = rows(0, 0)
 
     # Precisions (§9): full points up to N_p, the point N_p + 1 scaled by the fraction.
     scale = Ts / T_REF
@@ -387,7 +401,49 @@ def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
     if nr > 0:
         e0 = e0 + unit(REG + a + 1)  # entry j holds ft~(t - a - 1 + j) at the state's time t
     return DriverModel(Phi, Gam, Qn, H, precision, e0, D, i_v, f_v, i_e, f_e,
-                       jnp.asarray(npts))
+                       jnp.asarray(npts), H_aligned, jnp.abs(a - c), ~vis_long)
+
+
+def _shift_sources(sizes: Sizes) -> tuple[np.ndarray, np.ndarray]:
+    """For each row of ``Phi``, the (at most two) columns outside the plant where it can
+    be non-zero, ``-1`` for none: the shifts of the lag line and the register
+    (``driver_model``). Everything else in ``Phi`` is in the plant's 26 columns."""
+    n, nl = sizes.n_state, sizes.n_long
+    long, reg = N_PLANT + 4, sizes.n_state - sizes.n_reg
+    src = -np.ones((2, n), int)
+    for member, (vis_sig, vest_sig) in enumerate(((SIG_Y, SIG_A), (SIG_PSI, SIG_W))):
+        first = long + member * nl
+        if nl > 0:
+            src[:, first] = N_PLANT + vis_sig, N_PLANT + vest_sig
+            src[0, first + 1 : first + nl] = np.arange(first, first + nl - 1)
+    src[0, reg : n - 1] = np.arange(reg + 1, n)
+    return src[0], src[1]
+
+
+def phi_times(Phi, sizes: Sizes, X):
+    """``Phi @ X`` by structure: a product over the plant's columns and gathers for the
+    shifts, ``O(26 n k)`` instead of ``O(n^2 k)``."""
+    Y = Phi[:, :N_PLANT] @ X[:N_PLANT]
+    rows = np.arange(sizes.n_state)
+    for src in _shift_sources(sizes):
+        has = src >= 0
+        if has.any():
+            col = np.where(has, src, 0)
+            Y = Y + jnp.where(has, Phi[rows, col], 0.0)[:, None] * X[col]
+    return Y
+
+
+def core_states(sizes: Sizes) -> np.ndarray:
+    """Indices of the state without the longer lag line: plant, lag-1 copies, register.
+    Under ``Phi`` they evolve on their own (the lag line only receives from them)."""
+    return np.r_[0 : N_PLANT + 4, sizes.n_state - sizes.n_reg : sizes.n_state]
+
+
+def target_states(sizes: Sizes) -> np.ndarray:
+    """Indices of the target subsystem, target filter and register: independent of the
+    rest under ``Phi`` and the process noise (its own noise ``w_t``), coupled to it only
+    by the visual measurements."""
+    return np.r_[FT, sizes.n_state - sizes.n_reg : sizes.n_state]
 
 
 def register_states(sizes: Sizes) -> np.ndarray:

@@ -14,7 +14,9 @@ Stein equation solved by Smith doubling), never from unrolling the iteration. A 
 that fails returns ``ok = False`` and a finite ``X`` so that one bad member does not
 poison a vmapped batch.
 
-Measured and not taken (the Kalman DARE of a preview trial, n = 216, one core, 111 ms):
+The driver's filter (lqg.filter_covariance) solves its DARE on the core state only
+(154 states on a preview trial instead of 216), the lag line coming from Riccati steps.
+Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
 the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
 float32 doubling, 6e-6 relative error before any refinement; and finishing on the slow
 subspace once the doubled matrix has lost rank (after 5-8 of the 15 steps the delay
@@ -185,9 +187,12 @@ def kalman_gain(Phi, Gam, Qn, C, precision) -> tuple[jnp.ndarray, jnp.ndarray, j
     diag(precision)``; a zero precision (masked measurement) gives a zero column.
     Returns ``(M, P, ok)`` with ``P`` the prediction covariance.
     """
-    Gi = (C.T * precision) @ C
-    sol = solve_dare(Phi.T, Gi, Gam @ Qn @ Gam.T)
-    P = sol.X
+    sol = solve_dare(Phi.T, (C.T * precision) @ C, Gam @ Qn @ Gam.T)
+    return current_gain(sol.X, C, precision), sol.X, sol.ok
+
+
+def current_gain(P, C, precision):
+    """``M = P C' (C P C' + R)^-1 = (I + P C'R^-1C)^-1 P C' R^-1`` for the prediction
+    covariance ``P``, ``R^-1 = diag(precision)``: zero precision, zero column."""
     n = P.shape[0]
-    M = jnp.linalg.solve(jnp.eye(n) + P @ Gi, P @ C.T * precision)
-    return M, P, sol.ok
+    return jnp.linalg.solve(jnp.eye(n) + P @ ((C.T * precision) @ C), P @ C.T * precision)

@@ -378,7 +378,9 @@ def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
 
 
 # ---------------------------------------------------------------------------
-# Whole experiments: trials of one kind are stacked and vmapped.
+# Whole experiments: trials of one kind are stacked and run one after the other
+# (lax.map). Not vmapped: a vmapped cond runs both branches, and the filter's steps
+# over the relative delay (lqg.filter_covariance) would then all run for every member.
 
 
 class TrialGroup(eqx.Module):
@@ -442,8 +444,7 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
     out = {}
     for g in prepared.groups:
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
-        pred = jax.vmap(predict, in_axes=(0, 0, 0, None, None))(p, g.cond, g.sig, g.kind,
-                                                                prepared.Ts)
+        pred = jax.lax.map(lambda a: predict(*a, g.kind, prepared.Ts), (p, g.cond, g.sig))
         for i, name in enumerate(g.names):
             out[name] = jax.tree.map(operator.itemgetter(i), pred)
     return out
@@ -518,9 +519,9 @@ def map_population(fn, params, *args, batch_size: int = 1):
 
     The population is split evenly over the local devices (on the CPU one per core,
     which ``jaxdriver`` sets up at import); on each device members run one at a time,
-    or ``batch_size`` at a time vmapped. One at a time is the default: vmapping two
-    members was ~15% slower per member in benchmarks/forward.py (batched linear algebra,
-    and a vmapped ``while_loop`` runs every member to the slowest one's iteration count).
+    or ``batch_size`` at a time vmapped. One at a time is the default: vmapped, a
+    ``while_loop`` runs every member to the slowest one's iteration count and a ``cond``
+    runs both branches (see ``predict_experiment``).
     ``args`` are shared by all members. Pure: jit and grad apply.
     """
     size = jax.tree.leaves(params)[0].shape[0]

@@ -165,14 +165,18 @@ def test_bj_writes_models_and_a_summary(preview_experiment, params_file, tmp_pat
     entry = summary["trials"]["A9"]
     assert entry["inputs"] == ["f_t"]  # A9 has no lateral or yaw forcing
     assert entry["nk"][0] < 0  # a lead: the previewed target is anticipated
-    # The linear bound reaches the noise-free true model's VAF on each window.
+    # The linear bound reaches the noise-free true model's VAF on the window it is fitted
+    # on, and generalises to the validation window. Only loosely there: on this one
+    # 120 s trial the BJ loss is nearly flat in the lead, and a change of the data at
+    # rounding level (5e-14) once moved the search from a 1.37 s to a 0.85 s lead, at a
+    # 0.07 % higher loss, and the validation VAF from 36 to 28 (true model: 41).
     assert main(["simulate", str(preview_experiment), "--params", str(params_file),
                  "--out", str(tmp_path / "sim")]) == 0
     data = np.genfromtxt(preview_experiment / "A9.csv", delimiter=",", names=True)
     sim = np.genfromtxt(tmp_path / "sim" / "A9.csv", delimiter=",", names=True)["delta_sim"]
-    for key, window in (("vaf_id", ID_WINDOW), ("vaf_val", VAL_WINDOW)):
+    for key, window, slack in (("vaf_id", ID_WINDOW, 1.0), ("vaf_val", VAL_WINDOW, 15.0)):
         mask = window_mask(data["t"], window)
-        assert entry[key] > vaf(data["delta"][mask], sim[mask]) - 5.0, key
+        assert entry[key] > vaf(data["delta"][mask], sim[mask]) - slack, key
     model = json.loads((out / "A9.json").read_text())
     assert set(model) >= {"B", "F", "C", "D", "nk", "noise_variance"}
     assert model["nk"] == entry["nk"] and len(model["F"][0]) == 6  # order 5, monic

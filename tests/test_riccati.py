@@ -7,10 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from helpers import TS, random_params, setup
+from helpers import OTHER, TS, random_params, setup
 
-from jaxdriver.lqg import driver_gains
-from jaxdriver.plant import driver_model
+from jaxdriver.experiment import TABLE5
+from jaxdriver.lqg import driver_gains, filter_covariance
+from jaxdriver.plant import N_PLANT, core_states, driver_model, phi_times
 from jaxdriver.riccati import kalman_gain, lqr_gain, riccati_map, solve_dare
 
 
@@ -63,20 +64,42 @@ def test_kalman_matches_scipy_and_control(seed):
     assert max(abs(np.linalg.eigvals(A - A @ np.asarray(M) @ C))) < 1
 
 
+def live_states(model, sizes):
+    """States the estimate of the command depends on: the core and the lag-line slots up
+    to the more-delayed channel's lag (the slots beyond are never read)."""
+    long = N_PLANT + 4
+    r = min(int(model.rel_lag), sizes.n_long)
+    slots = [long + member * sizes.n_long + k for member in range(2) for k in range(r)]
+    return np.sort(np.r_[core_states(sizes), np.asarray(slots, int)])
+
+
 @pytest.mark.parametrize("trial", ["A7", "A1", "A10"])
-def test_driver_plant_gains_match_scipy(trial):
-    p, cond, sig, kind = setup(trial, 100)
+@pytest.mark.parametrize("table", ["table5", "other"])
+def test_driver_plant_gains_match_scipy(trial, table):
+    p, cond, sig, kind = setup(trial, 100, table=TABLE5 if table == "table5" else OTHER)
     model = jax.tree.map(np.asarray, driver_model(p, cond, kind, TS))
     gains = driver_gains(driver_model(p, cond, kind, TS), p.q_delta, kind.sizes)
     assert bool(gains.ok)
-    # Kalman filter: drop masked preview points (zero precision) for scipy.
+    assert bool(model.visual_first) == (table == "table5")  # both channel orders
+    # Kalman filter on the whole state by scipy: drop masked preview points (zero
+    # precision).
     keep = model.precision > 0
     C, Rn = model.H[keep], np.diag(1 / model.precision[keep])
     Qf = model.Gam @ model.Qn @ model.Gam.T
     P = sla.solve_discrete_are(model.Phi.T, C.T, Qf, Rn)
     M = P @ C.T @ np.linalg.inv(C @ P @ C.T + Rn)
-    assert rel(np.asarray(gains.M)[:, keep], M) < 1e-9
+    live = live_states(model, kind.sizes)
+    assert rel(np.asarray(gains.M)[live][:, keep], M[live]) < 1e-9
     assert np.all(np.asarray(gains.M)[:, ~keep] == 0)
+    # The rows left out do not reach the command: the estimator's Markov parameters
+    # kappa0 A_bar^t M equal those of the filter with scipy's gain.
+    M_full = np.zeros_like(np.asarray(gains.M))
+    M_full[:, keep] = M
+    A_full = (np.eye(M.shape[0]) - M_full @ model.H) @ model.Phi
+    row_new, row_ref = np.asarray(gains.kappa0), np.asarray(gains.kappa0)
+    for t in range(200):
+        assert rel(row_new @ np.asarray(gains.M), row_ref @ M_full) < 1e-9, t
+        row_new, row_ref = row_new @ np.asarray(gains.A_bar), row_ref @ A_full
     # Residual and stability of the filter's own dynamics.
     Gi = (C.T / np.diag(Rn)) @ C
     res = np.asarray(riccati_map(jnp.asarray(P), jnp.asarray(model.Phi.T), jnp.asarray(Gi),
@@ -92,19 +115,58 @@ def test_driver_plant_gains_match_scipy(trial):
     assert max(abs(np.linalg.eigvals(model.Phi - np.outer(Bu[:, 0], np.asarray(gains.K))))) < 1
 
 
+@pytest.mark.parametrize("trial", ["A7", "A1", "A3"])
+def test_filter_by_channels_equals_the_dare_on_the_whole_state(trial):
+    """Reorganised innovations (a DARE on the core state and Riccati steps over the
+    relative delay) against SDA on the whole base-time state, on the states that matter,
+    for parameter sets across the search box (either channel the more delayed,
+    fractional delays)."""
+    _, cond, _, kind = setup(trial, 10)
+    pop = random_params(6, seed=5)
+    firsts = set()
+    for i in range(6):
+        p = jax.tree.map(lambda x: x[i], pop)
+        model = driver_model(p, cond, kind, TS)
+        firsts.add(bool(model.visual_first))
+        sol = solve_dare(model.Phi.T, (model.H.T * model.precision) @ model.H,
+                         model.Gam @ model.Qn @ model.Gam.T)
+        P, ok = jax.jit(filter_covariance, static_argnums=1)(model, kind.sizes)
+        assert bool(ok) and bool(sol.ok)
+        live = np.ix_(*(live_states(model, kind.sizes),) * 2)
+        assert rel(np.asarray(P)[live], np.asarray(sol.X)[live]) < 1e-11
+    assert firsts == {True, False}
+
+
+def test_phi_times_is_the_product():
+    """The structured ``Phi @ X`` (plant columns and shift gathers) is the dense one, for
+    either channel on the longer lag line."""
+    for trial in ("A7", "A3"):
+        _, cond, _, kind = setup(trial, 10)
+        X = np.random.default_rng(0).normal(size=(kind.sizes.n_state, 7))
+        for table in (TABLE5, OTHER):
+            p, _, _, _ = setup(trial, 10, table=table)
+            Phi = driver_model(p, cond, kind, TS).Phi
+            assert np.abs(np.asarray(phi_times(Phi, kind.sizes, X) - Phi @ X)).max() < 1e-14
+
+
 def test_driver_plant_filter_is_stable_across_the_search_box():
-    """The Kalman DARE on the driver plant, for parameter sets across the search box
+    """The Kalman DARE on the driver plant (its core state, what filter_covariance
+    solves), for parameter sets across the search box
     (some of them ill-conditioned: precise canals, cheap steering): the residual is at
     rounding, and data perturbed at rounding level (1e-15) move the solution by less
-    than 1e-10 (SDA: ~4e-12). A solver that gives up the doubling's stability fails
+    than 1e-10 (SDA on the whole state: ~4e-12). A solver that gives up the doubling's stability fails
     this although its residuals look fine: one that truncated the doubled matrix to
     its slow subspace and finished on a small DARE (1.7x faster) moved by 0.7-3e-9."""
     _, cond, _, kind = setup("A1", 10)
     pop = random_params(8, seed=3)
 
-    def inputs(p):
+    core = core_states(kind.sizes)
+
+    def inputs(p):  # the DARE that filter_covariance solves: the core state
         m = driver_model(p, cond, kind, TS)
-        return m.Phi.T, (m.H.T * m.precision) @ m.H, m.Gam @ m.Qn @ m.Gam.T
+        H = m.H_aligned[:, core]
+        cc = np.ix_(core, core)
+        return m.Phi[cc].T, (H.T * m.precision) @ H, (m.Gam @ m.Qn @ m.Gam.T)[cc]
 
     A, G, H = jax.vmap(inputs)(pop)
     solve = jax.jit(jax.vmap(lambda a, g, h: solve_dare(a, g, h).X))
