@@ -126,7 +126,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     Pi = jnp.zeros((n, n)).at[cc].set(0.5 * (Pi_c + Pi_c.T))
 
     # The less-delayed channel's rows (the same in H and H_aligned) and precisions.
-    visual = jnp.arange(prec.shape[0]) < prec.shape[0] - 2
+    visual = np.arange(prec.shape[0]) < sizes.n_prev  # visual rows first, then vestibular
     H = model.H_aligned
     w = jnp.where(jnp.where(model.visual_first, visual, ~visual), prec, 0.0)
     in_target = np.zeros(n, bool)

@@ -409,7 +409,7 @@ def _shift_sources(sizes: Sizes) -> tuple[np.ndarray, np.ndarray]:
     be non-zero, ``-1`` for none: the shifts of the lag line and the register
     (``driver_model``). Everything else in ``Phi`` is in the plant's 26 columns."""
     n, nl = sizes.n_state, sizes.n_long
-    long, reg = N_PLANT + 4, sizes.n_state - sizes.n_reg
+    long, reg = N_PLANT + 4, n - sizes.n_reg
     src = -np.ones((2, n), int)
     for member, (vis_sig, vest_sig) in enumerate(((SIG_Y, SIG_A), (SIG_PSI, SIG_W))):
         first = long + member * nl
@@ -436,14 +436,14 @@ def phi_times(Phi, sizes: Sizes, X):
 def core_states(sizes: Sizes) -> np.ndarray:
     """Indices of the state without the longer lag line: plant, lag-1 copies, register.
     Under ``Phi`` they evolve on their own (the lag line only receives from them)."""
-    return np.r_[0 : N_PLANT + 4, sizes.n_state - sizes.n_reg : sizes.n_state]
+    return np.r_[0 : N_PLANT + 4, register_states(sizes)]
 
 
 def target_states(sizes: Sizes) -> np.ndarray:
     """Indices of the target subsystem, target filter and register: independent of the
     rest under ``Phi`` and the process noise (its own noise ``w_t``), coupled to it only
     by the visual measurements."""
-    return np.r_[FT, sizes.n_state - sizes.n_reg : sizes.n_state]
+    return np.r_[FT, register_states(sizes)]
 
 
 def register_states(sizes: Sizes) -> np.ndarray:
