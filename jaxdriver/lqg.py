@@ -3,6 +3,8 @@ Kalman gain, and the prediction from base time to the present."""
 
 from __future__ import annotations
 
+import math
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -12,6 +14,7 @@ import numpy as np
 from jaxdriver.plant import (
     CONTROLLED_STATES,
     FILTER_STATES,
+    FT,
     DriverModel,
     Sizes,
     core_states,
@@ -19,6 +22,7 @@ from jaxdriver.plant import (
     register_states,
     target_states,
 )
+from jaxdriver.forcing import TARGET_FILTER
 from jaxdriver.riccati import current_gain, solve_dare
 
 
@@ -118,12 +122,15 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     Q = model.Gam @ model.Qn @ model.Gam.T
     Q_vehicle = model.Gam[:, :3] @ model.Qn[:3, :3] @ model.Gam[:, :3].T  # no target noise
     cc = jnp.ix_(core, core)
-    Hc = model.H_aligned[:, core]
-    Gc = (Hc.T * prec) @ Hc
-    sol = solve_dare(Phi[cc].T, Gc, Q[cc])
-    Pc = sol.X
-    Pi_c = jnp.linalg.solve(jnp.eye(core.size) + Pc @ Gc, Pc)  # filtered at t - 1 - r
-    Pi = jnp.zeros((n, n)).at[cc].set(0.5 * (Pi_c + Pi_c.T))
+    buckets = register_buckets(sizes)
+    if len(buckets) == 1:
+        Pi_c, ok = _core_filter(model, sizes, buckets[0])
+    else:  # a lax.map'ed member runs only its own branch
+        need = model.n_p + 3  # register entries up to n_p + 2 are measured (visual rows n, n + 1)
+        index = jnp.sum(jnp.asarray(buckets) < need)
+        Pi_c, ok = jax.lax.switch(jnp.minimum(index, len(buckets) - 1),
+                                  [partial(_core_filter, model, sizes, b) for b in buckets])
+    Pi = jnp.zeros((n, n)).at[cc].set(Pi_c)
 
     # The less-delayed channel's rows (the same in H and H_aligned) and precisions.
     visual = np.arange(prec.shape[0]) < sizes.n_prev  # visual rows first, then vestibular
@@ -160,7 +167,70 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
 
     X = predict(Pi, jnp.asarray(False))
     X, _ = jax.lax.scan(step, X, jnp.arange(sizes.n_long))
-    return X, sol.ok & jnp.all(jnp.isfinite(X))
+    return X, ok & jnp.all(jnp.isfinite(X))
+
+
+# Register lengths of the core DARE on preview trials: its cost is cubic in the core
+# size, and the register is sized for the longest preview in the bounds. Entries beyond
+# the measured points are unmeasured predictions of the target and follow from the
+# shorter register exactly (``_core_filter``); each member takes the shortest that holds
+# its points. Under vmap every branch runs.
+REGISTER_BUCKETS = 8
+MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
+
+
+def register_buckets(sizes: Sizes) -> tuple[int, ...]:
+    """The register lengths ``filter_covariance`` chooses from (the full one last)."""
+    nr = sizes.n_reg
+    if nr < MIN_BUCKET_REGISTER:
+        return (nr,)
+    return tuple(sorted({math.ceil(nr * i / REGISTER_BUCKETS)
+                         for i in range(1, REGISTER_BUCKETS + 1)}))
+
+
+def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
+    """Filtered covariance on the core state from a DARE whose register holds only its
+    first ``nb`` entries (all the measured ones), and its ``ok`` flag.
+
+    With the register cut at ``nb`` its newest entry is fed by the target filter, which
+    then runs ``s = n_reg - nb`` steps behind the whole register's. The entries beyond,
+    and the whole register's filter state, are that state propagated ``k`` steps,
+    ``C F^k x + sum_i C F^(k-1-i) b w_i``, with target noises ``w_i`` that no
+    measurement has seen: ``Pi = T Pi_nb T' + q Psi Psi'``."""
+    core = core_states(sizes)
+    nr = sizes.n_reg
+    n_keep = core.size - nr + nb  # plant and lag-1 copies (30), then nb entries
+    kept = core[:n_keep]
+    Phi = model.Phi[jnp.ix_(kept, kept)]
+    if nb < nr:
+        Phi = Phi.at[n_keep - 1, FT].set(TARGET_FILTER.C)
+    H = model.H_aligned[:, kept]
+    Q = (model.Gam @ model.Qn @ model.Gam.T)[jnp.ix_(kept, kept)]
+    G = (H.T * model.precision) @ H
+    sol = solve_dare(Phi.T, G, Q)
+    Pi = jnp.linalg.solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
+    Pi = 0.5 * (Pi + Pi.T)
+    if nb == nr:
+        return Pi, sol.ok
+    s = nr - nb
+    F, b, c = model.Phi[FT, FT], model.Gam[FT, 3], jnp.asarray(TARGET_FILTER.C)
+
+    def power(Fk, _):
+        return F @ Fk, Fk
+
+    Fs_last, Fs = jax.lax.scan(power, jnp.eye(4), None, length=s)  # F^k, k < s; F^s
+    h = c @ Fs @ b  # h[m] = c F^m b
+    k = np.arange(s)
+    lag = k[:, None] - 1 - k[None, :]  # entry nb + k, noise i: c F^(k-1-i) b for i < k
+    T = jnp.zeros((core.size, n_keep)).at[np.arange(n_keep), np.arange(n_keep)].set(1.0)
+    ft = np.arange(FT.start, FT.stop)
+    T = T.at[ft].set(0.0).at[np.ix_(ft, ft)].set(Fs_last)
+    T = T.at[np.ix_(n_keep + k, ft)].set(c @ Fs)
+    Psi = jnp.zeros((core.size, s))
+    Psi = Psi.at[n_keep:].set(jnp.where(lag >= 0, h[np.clip(lag, 0, s - 1)], 0.0))
+    Psi = Psi.at[ft].set((Fs[::-1] @ b).T)  # F^(s-1-i) b
+    q = model.Qn[3, 3]
+    return T @ Pi @ T.T + q * (Psi @ Psi.T), sol.ok
 
 
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:

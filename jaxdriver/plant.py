@@ -275,6 +275,7 @@ class DriverModel(NamedTuple):
     H_aligned: jnp.ndarray  # (m, n)
     rel_lag: jnp.ndarray  # int
     visual_first: jnp.ndarray  # bool
+    n_p: jnp.ndarray  # int: index of the last full preview point (the next is fractional)
 
 
 def admissible(p: DriverParams, kind: TrialKind, Ts: float):
@@ -401,7 +402,7 @@ def driver_model(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float
     if nr > 0:
         e0 = e0 + unit(REG + a + 1)  # entry j holds ft~(t - a - 1 + j) at the state's time t
     return DriverModel(Phi, Gam, Qn, H, precision, e0, D, i_v, f_v, i_e, f_e,
-                       jnp.asarray(npts), H_aligned, jnp.abs(a - c), ~vis_long)
+                       jnp.asarray(npts), H_aligned, jnp.abs(a - c), ~vis_long, n_p)
 
 
 def _shift_sources(sizes: Sizes) -> tuple[np.ndarray, np.ndarray]:

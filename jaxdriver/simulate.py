@@ -54,9 +54,9 @@ from jaxdriver.riccati import solve_stein
 
 
 class TrialSignals(NamedTuple):
-    """Recorded inputs of one trial, each ``(N,)``, and the world's response to the
-    forcing alone (``(N, 4)``: y, psi, a_ve, w_ve with no steering), which does not
-    depend on the driver."""
+    """Recorded inputs of one trial, each ``(N,)``, and the spectrum of the world's
+    response to the forcing alone (``(4, fft_length // 2 + 1)``: y, psi, a_ve, w_ve with
+    no steering), which does not depend on the driver."""
 
     f_t: jnp.ndarray
     f_v: jnp.ndarray
@@ -77,9 +77,19 @@ def world_free_response(cond: Conditions, f_v, f_v_dot, f_w, Ts: float):
     return out
 
 
-def trial_signals(cond: Conditions, f_t, f_v, f_v_dot, f_w, Ts: float) -> TrialSignals:
+def fft_length(n_samples: int, kind: TrialKind) -> int:
+    """Transform length of a trial's convolutions: every product of two sequences of
+    the trial's length and the preview window, delayed by the longest admissible delay
+    (``d_max + n_long``), fits without wrapping."""
+    sizes = kind.sizes
+    return fft_size(2 * (n_samples + sizes.n_prev - 1) + sizes.d_max + sizes.n_long + 4)
+
+
+def trial_signals(cond: Conditions, kind: TrialKind, f_t, f_v, f_v_dot, f_w, Ts: float
+                  ) -> TrialSignals:
     arrays = [jnp.asarray(x, jnp.float64) for x in (f_t, f_v, f_v_dot, f_w)]
-    return TrialSignals(*arrays, world_free_response(cond, *arrays[1:], Ts))
+    free = world_free_response(cond, *arrays[1:], Ts)
+    return TrialSignals(*arrays, jnp.fft.rfft(free.T, fft_length(free.shape[0], kind)))
 
 
 # ---------------------------------------------------------------------------
@@ -142,14 +152,17 @@ def _conv(a, b, n: int):
 
 def series_inverse(a, N: int):
     """First N coefficients of ``1 / a(z)`` (``a[0] = 1``) by Newton's iteration,
-    ``g <- g (2 - a g)``, which doubles the number of exact coefficients each step."""
+    ``g <- g (2 - a g)``, which doubles the number of exact coefficients each step.
+    Both products of a step keep ``n`` coefficients of an ``n``-term by an ``n/2``-term
+    sequence, so their transforms need only ``1.5 n`` points, and share that of ``g``."""
     g = jnp.ones(1) / a[0]
     n = 1
     while n < N:
-        n = min(2 * n, N)
-        g = jnp.pad(g, (0, n - g.shape[0]))
-        ag = _conv(a[:n], g, n)
-        g = _conv(g, (-ag).at[0].add(2.0), n)
+        n_old, n = n, min(2 * n, N)
+        L = fft_size(n + n_old - 1)
+        G = jnp.fft.rfft(g, L)
+        ag = jnp.fft.irfft(jnp.fft.rfft(a[:n], L) * G, L)[:n]
+        g = jnp.fft.irfft(G * jnp.fft.rfft((-ag).at[0].add(2.0), L), L)[:n]
     return g
 
 
@@ -235,7 +248,10 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
         cols += [w0, x_corr]
     R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
 
-    L = fft_size(2 * (N + S) + sizes.d_max + 4)
+    L = fft_length(N, kind)
+    if sig.free.shape[-1] != L // 2 + 1:
+        raise ValueError("the trial signals were prepared for another trial kind "
+                         "(trial_signals(cond, kind, ...) with this kind)")
     k = jnp.arange(L // 2 + 1)
     z_inv = jnp.exp(-2j * jnp.pi * k / L)  # spectrum of a one-sample delay
 
@@ -246,29 +262,43 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     alpha_v = delay_op(p.tau_vi / Ts)
     alpha_e = delay_op(p.tau_ve / Ts)
     F = lambda x: jnp.fft.rfft(x, L)
-    r_y, r_psi, r_a, r_w, r_c = (F(R[:, i]) for i in range(5))
-    h_y, h_psi, h_a, h_w, h_delta = (F(h_u[:, i]) for i in range(5))
+    r_y, r_psi, r_a, r_w = F(R[:, :4].T)
+    h_y, h_psi, h_a, h_w, h_delta = F(h_u.T)
 
     # Loop: the command's effect on itself, through the world and through the
-    # driver's own knowledge of it.
+    # driver's own knowledge of it (the last two short or shifted: in time).
     D = model.D
     j = jnp.arange(sizes.d_max)
+    t = jnp.arange(N)
     kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(gains.kappa)
+    known = jnp.where(t > D, R[jnp.clip(t - D - 1, 0, N - 1), 4], 0.0)
     through_world = alpha_v * (r_y * h_y + r_psi * h_psi) + alpha_e * (r_a * h_a + r_w * h_w)
-    loop = jnp.fft.irfft(F(kappa_seq) + r_c * z_inv ** (D + 1) + through_world, L)[:N]
 
     # Exogenous drive: forcing through the world, target through the visual channel.
-    free = [F(sig.free[:, i]) for i in range(4)]
+    free = sig.free
     drive = alpha_v * (r_y * free[0] + r_psi * free[1]) + alpha_e * (r_a * free[2] + r_w * free[3])
     if kind.has_target:
+        # alpha_v [theta], theta(k) = (F0 * G)(k + S) - R_6(k): the whole drive is
+        # transformed back S samples late, so no transform of theta is needed; the
+        # product's first S samples (anticausal taps on the first S targets) and R_6
+        # are taken out in time.
         G = jnp.concatenate([anticausal, R[:, 5]])
-        theta = _conv(F0, G, N + S)[S:] - R[:, 6]
-        drive = drive + alpha_v * F(theta)
-    drive = jnp.fft.irfft(drive, L)[:N]
+        F0_s, G_s = F(jnp.stack([F0, G]))
+        drive = z_inv**S * drive + alpha_v * F0_s * G_s
+        early = jnp.convolve(F0[:S], anticausal)[:S] if S else jnp.zeros(0)
+        late_by = p.tau_vi / Ts
+    tw, drive = jnp.fft.irfft(jnp.stack([through_world, drive]), L)
+    tw = tw[:N]
+    loop = tw + kappa_seq + known
+    if kind.has_target:
+        drive = (drive[S : S + N] - fractional_delay(R[:, 6], late_by)
+                 - fractional_delay(early, late_by - S, N))
+    else:
+        drive = drive[:N]
     process = None
     if noise is not None:  # process noise enters the world, not the driver's knowledge
         process, measurement = noise
-        drive = drive + _conv(jnp.fft.irfft(through_world, L)[:N], process, N)
+        drive = drive + _conv(tw, process, N)
 
         def kf(x, mv):
             x = gains.A_bar @ x + mv
@@ -420,7 +450,7 @@ def prepare(experiment: Experiment, *, bounds: dict | None = None) -> PreparedEx
     groups = []
     for (kind, _), members in buckets.items():
         conds = [Conditions.of(t.spec) for _, t in members]
-        sigs = [trial_signals(c, t.f_t, t.f_v, t.f_v_dot, t.f_w, Ts)
+        sigs = [trial_signals(c, kind, t.f_t, t.f_v, t.f_v_dot, t.f_w, Ts)
                 for c, (_, t) in zip(conds, members)]
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
         groups.append(TrialGroup(kind, tuple(n for n, _ in members),

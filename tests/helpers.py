@@ -57,9 +57,10 @@ def setup(trial: str, n: int, table=TABLE5, seed: int = 0, bounds=None):
     spec = TRIALS[trial]
     s = forcing(trial, n, seed)
     cond = Conditions.of(spec)
-    sig = trial_signals(cond, s["f_t"], s["f_v"], s["f_v_dot"], s["f_w"], TS)
+    kind = TrialKind.of(spec, TS, bounds)
+    sig = trial_signals(cond, kind, s["f_t"], s["f_v"], s["f_v_dot"], s["f_w"], TS)
     p = DriverParams.make(**resolved(table, trial))
-    return p, cond, sig, TrialKind.of(spec, TS, bounds)
+    return p, cond, sig, kind
 
 
 def reference_args(trial: str, table=TABLE5):

@@ -10,7 +10,7 @@ import scipy.linalg as sla
 from helpers import OTHER, TS, random_params, setup
 
 from jaxdriver.experiment import TABLE5
-from jaxdriver.lqg import driver_gains, filter_covariance
+from jaxdriver.lqg import _core_filter, driver_gains, filter_covariance, register_buckets
 from jaxdriver.plant import N_PLANT, core_states, driver_model, phi_times
 from jaxdriver.riccati import kalman_gain, lqr_gain, riccati_map, solve_dare
 
@@ -135,6 +135,30 @@ def test_filter_by_channels_equals_the_dare_on_the_whole_state(trial):
         live = np.ix_(*(live_states(model, kind.sizes),) * 2)
         assert rel(np.asarray(P)[live], np.asarray(sol.X)[live]) < 1e-11
     assert firsts == {True, False}
+
+
+def test_short_register_filter_equals_the_whole_register():
+    """The core DARE with the register cut after the measured points, extended by the
+    target filter's prediction, is the DARE on the whole register, for every register
+    length (bucket) of a preview trial, at its shortest admissible point count (the
+    fractional point on its last entry) and with the full points on and off the grid."""
+    p0, cond, _, kind = setup("A7", 10)
+    buckets = register_buckets(kind.sizes)
+    assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_reg
+    whole = jax.jit(lambda m: _core_filter(m, kind.sizes, kind.sizes.n_reg))
+    checked = 0
+    for nb in buckets[:-1]:
+        for T_p in ((nb - 3 + 0.4) * TS, (nb - 5) * TS):
+            if not 0.1 <= T_p <= 1.2:
+                continue
+            model = driver_model(p0.replace(T_p=T_p), cond, kind, TS)
+            assert int(model.n_p) + 3 <= nb
+            short, ok_s = jax.jit(lambda m, nb=nb: _core_filter(m, kind.sizes, nb))(model)
+            ref, ok_w = whole(model)
+            assert bool(ok_s) and bool(ok_w)
+            assert rel(short, ref) < 1e-11, (nb, T_p)
+            checked += 1
+    assert checked >= 2 * (len(buckets) - 2)
 
 
 def test_phi_times_is_the_product():

@@ -22,7 +22,13 @@ from helpers import (
 
 from jaxdriver.experiment import PARAM_NAMES, TABLE5
 from jaxdriver.plant import Sizes
-from jaxdriver.simulate import _loop, map_population, markov_sequence, series_inverse
+from jaxdriver.simulate import (
+    _loop,
+    map_population,
+    markov_sequence,
+    series_inverse,
+    trial_signals,
+)
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
 
@@ -70,7 +76,8 @@ def test_register_padding_leaves_prediction_unchanged():
     s = kind.sizes
     padded = dataclasses.replace(kind, sizes=Sizes(s.n_long + 4, s.n_prev + 5, s.n_reg + 12,
                                                    s.d_max + 3))
-    assert rel(predict_jit(p, cond, sig, padded, TS).delta, base) < 1e-10
+    sig_padded = trial_signals(cond, padded, sig.f_t, sig.f_v, sig.f_v_dot, sig.f_w, TS)
+    assert rel(predict_jit(p, cond, sig_padded, padded, TS).delta, base) < 1e-10
 
 
 @pytest.mark.parametrize("name", ["tau_vi", "tau_ve", "T_t", "T_p"])
