@@ -114,6 +114,9 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     out (zero), which changes neither. The target subsystem keeps the visual channel's
     time: where that channel is the more delayed one it stands still after the first
     step (it is independent of the rest but for the visual measurements).
+    The core DARE itself holds the register only up to the last measured preview point
+    (``register_buckets``, ``_core_filter``): the entries beyond are the target
+    filter's predictions, added exactly afterwards.
     Returns ``(P, ok)``.
     """
     n = model.Phi.shape[0]
@@ -126,7 +129,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     if len(buckets) == 1:
         Pi_c, ok = _core_filter(model, sizes, buckets[0])
     else:  # a lax.map'ed member runs only its own branch
-        need = model.n_p + 3  # register entries up to n_p + 2 are measured (visual rows n, n + 1)
+        need = model.n_p + 3  # entries up to n_p + 2 are measured (visual row n: n, n + 1)
         index = jnp.sum(jnp.asarray(buckets) < need)
         Pi_c, ok = jax.lax.switch(jnp.minimum(index, len(buckets) - 1),
                                   [partial(_core_filter, model, sizes, b) for b in buckets])
@@ -180,11 +183,13 @@ MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
 
 
 def register_buckets(sizes: Sizes) -> tuple[int, ...]:
-    """The register lengths ``filter_covariance`` chooses from (the full one last)."""
-    nr = sizes.n_reg
-    if nr < MIN_BUCKET_REGISTER:
-        return (nr,)
-    return tuple(sorted({math.ceil(nr * i / REGISTER_BUCKETS)
+    """The register lengths ``filter_covariance`` chooses from, shortest first. The
+    longest holds every preview point the sizes allow (the whole register may be
+    longer, for the LQR's lag)."""
+    top = min(sizes.n_reg, sizes.n_prev + 1)
+    if top < MIN_BUCKET_REGISTER:
+        return (top,)
+    return tuple(sorted({math.ceil(top * i / REGISTER_BUCKETS)
                          for i in range(1, REGISTER_BUCKETS + 1)}))
 
 

@@ -15,7 +15,8 @@ that fails returns ``ok = False`` and a finite ``X`` so that one bad member does
 poison a vmapped batch.
 
 The driver's filter (lqg.filter_covariance) solves its DARE on the core state only
-(154 states on a preview trial instead of 216), the lag line coming from Riccati steps.
+(on a preview trial the plant and the measured part of the register, at most 154 states
+instead of 216), the lag line coming from Riccati steps.
 Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
 the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
 float32 doubling, 6e-6 relative error before any refinement; and finishing on the slow

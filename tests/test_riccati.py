@@ -144,7 +144,7 @@ def test_short_register_filter_equals_the_whole_register():
     fractional point on its last entry) and with the full points on and off the grid."""
     p0, cond, _, kind = setup("A7", 10)
     buckets = register_buckets(kind.sizes)
-    assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_reg
+    assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_prev + 1
     whole = jax.jit(lambda m: _core_filter(m, kind.sizes, kind.sizes.n_reg))
     checked = 0
     for nb in buckets[:-1]:
