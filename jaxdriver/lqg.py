@@ -23,7 +23,7 @@ from jaxdriver.plant import (
     target_states,
 )
 from jaxdriver.forcing import TARGET_FILTER
-from jaxdriver.riccati import current_gain, solve_dare
+from jaxdriver.riccati import current_gain, solve_dare, solve_dare_factored
 
 
 class DriverGains(NamedTuple):
@@ -193,6 +193,23 @@ def register_buckets(sizes: Sizes) -> tuple[int, ...]:
                          for i in range(1, REGISTER_BUCKETS + 1)}))
 
 
+def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
+    """``(A, G, L)`` of the core DARE ``X = A' X (I + G X)^-1 A + L L'`` with the
+    register cut after ``nb`` entries (the target filter then feeds entry ``nb - 1``):
+    ``A = Phi'``, ``G = H' R^-1 H`` on the aligned rows, ``L L' = Gam Qn Gam'``."""
+    core = core_states(sizes)
+    n_keep = core.size - sizes.n_reg + nb  # plant and lag-1 copies (30), then nb entries
+    kept = core[:n_keep]
+    Phi = model.Phi[jnp.ix_(kept, kept)]
+    if nb < sizes.n_reg:
+        Phi = Phi.at[n_keep - 1, FT].set(TARGET_FILTER.C)
+    H = model.H_aligned[:, kept]
+    G = (H.T * model.precision) @ H
+    q = jnp.diag(model.Qn)  # diagonal: Gam Qn Gam' has rank 4, its factor is Gam Qn^1/2
+    L = model.Gam[kept] * jnp.where(q > 0, jnp.sqrt(jnp.where(q > 0, q, 1.0)), 0.0)
+    return Phi.T, G, L
+
+
 def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     """Filtered covariance on the core state from a DARE whose register holds only its
     first ``nb`` entries (all the measured ones), and its ``ok`` flag.
@@ -204,15 +221,9 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     measurement has seen: ``Pi = T Pi_nb T' + q Psi Psi'``."""
     core = core_states(sizes)
     nr = sizes.n_reg
-    n_keep = core.size - nr + nb  # plant and lag-1 copies (30), then nb entries
-    kept = core[:n_keep]
-    Phi = model.Phi[jnp.ix_(kept, kept)]
-    if nb < nr:
-        Phi = Phi.at[n_keep - 1, FT].set(TARGET_FILTER.C)
-    H = model.H_aligned[:, kept]
-    Q = (model.Gam @ model.Qn @ model.Gam.T)[jnp.ix_(kept, kept)]
-    G = (H.T * model.precision) @ H
-    sol = solve_dare(Phi.T, G, Q)
+    n_keep = core.size - nr + nb
+    A, G, L = core_dare_inputs(model, sizes, nb)
+    sol = solve_dare_factored(A, G, L)
     Pi = jnp.linalg.solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
     Pi = 0.5 * (Pi + Pi.T)
     if nb == nr:

@@ -59,9 +59,35 @@ def riccati_map(X, A, G, H):
     return A.T @ X @ jnp.linalg.solve(jnp.eye(n) + G @ X, A) + H
 
 
-def _sda(A, G, H):
+def _sda_factored_step(A, G, L):
+    """One doubling step with ``H = L L'`` kept as its factor (Woodbury): with
+    ``Y = I + L'GL``, ``W^-1 = I - GL Y^-1 L'`` and ``H1 = L L' + (A'L) Y^-1 (A'L)'``, so
+    the factor doubles its columns and no ``n x n`` inverse or product with ``H`` is
+    formed: ``6 n^3 + 10 n^2 r`` flops against ``20 n^3``."""
+    GL = G @ L
+    Y = jnp.eye(L.shape[1]) + L.T @ GL
+    R = jnp.linalg.cholesky(0.5 * (Y + Y.T))  # Y >= I: well conditioned
+    Rinv = jax.scipy.linalg.solve_triangular(R, jnp.eye(L.shape[1]), lower=True)
+    GLc = GL @ Rinv.T  # GL Y^-1 GL' = GLc GLc', as Y^-1 = Rinv' Rinv
+    WA = A - GLc @ (Rinv @ (L.T @ A))
+    WG = G - GLc @ GLc.T
+    A1 = A @ WA
+    G1 = G + A @ WG @ A.T
+    L1 = jnp.concatenate([L, A.T @ (L @ Rinv.T)], axis=1)
+    return A1, 0.5 * (G1 + G1.T), L1
+
+
+def _sda(A, G, H, L=None):
     n = A.shape[0]
     eye = jnp.eye(n)
+    k0 = 0
+    if L is not None:
+        # The first steps with H of low rank (its factor L), while the factor stays
+        # narrower than ~2n/3 (each step doubles it); dense from there on.
+        while 3 * L.shape[1] <= 2 * n:
+            A, G, L = _sda_factored_step(A, G, L)
+            k0 += 1
+        H = L @ L.T
 
     def cond(state):
         k, _, _, _, delta = state
@@ -83,7 +109,7 @@ def _sda(A, G, H):
         delta = jnp.linalg.norm(H1 - Hk) / jnp.maximum(jnp.linalg.norm(H1), 1e-300)
         return k + 1, A1, G1, H1, delta
 
-    init = (0, A, G, H, jnp.asarray(jnp.inf, A.dtype))
+    init = (k0, A, G, H, jnp.asarray(jnp.inf, A.dtype))
     _, _, _, X, _ = jax.lax.while_loop(cond, body, init)
     return X
 
@@ -94,13 +120,13 @@ def _check(X, A, G, H):
     return ok
 
 
-def _solve_impl(A, G, H):
-    X = _sda(A, G, H)
+def _solve_impl(A, G, H, L=None):
+    X = _sda(A, G, H, L)
     ok = _check(X, A, G, H)
     return RiccatiSolution(jnp.where(ok, X, jnp.zeros_like(X)), ok)
 
 
-_solve = jax.custom_vjp(_solve_impl)
+_solve = jax.custom_vjp(lambda A, G, H: _solve_impl(A, G, H))
 
 
 def _solve_fwd(A, G, H):
@@ -162,6 +188,28 @@ def _solve_bwd(res, cot):
 _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
+def _factored_impl(A, G, L):
+    return _solve_impl(A, G, L @ L.T, L)
+
+
+_solve_factored = jax.custom_vjp(_factored_impl)
+
+
+def _factored_fwd(A, G, L):
+    H = L @ L.T
+    sol = _solve_impl(A, G, H, L)
+    return sol, (sol.X, sol.ok, A, G, H, L)
+
+
+def _factored_bwd(res, cot):
+    *res, L = res
+    gA, gG, gH = _solve_bwd(tuple(res), cot)
+    return gA, gG, (gH + gH.T) @ L  # H = L L'
+
+
+_solve_factored.defvjp(_factored_fwd, _factored_bwd)
+
+
 def solve_dare(A, G, H) -> RiccatiSolution:
     """Stabilising solution of ``X = A' X (I + G X)^-1 A + H`` (SDA, implicit adjoint).
 
@@ -171,6 +219,14 @@ def solve_dare(A, G, H) -> RiccatiSolution:
       ``RiccatiSolution(X, ok)``; where ``ok`` is False, ``X`` is zero (finite).
     """
     return _solve(A, G, H)
+
+
+def solve_dare_factored(A, G, L) -> RiccatiSolution:
+    """``solve_dare(A, G, L @ L.T)`` for ``H`` given by a factor ``L`` (n, r) of low rank
+    (a process-noise covariance ``Gamma Q Gamma'``): the first doubling steps then work on
+    the factor, ~20 % fewer flops on the driver's filter. Same solution and gradients
+    (to ``L`` through ``H = L L'``)."""
+    return _solve_factored(A, G, L)
 
 
 def lqr_gain(Phi, B, Q, R) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -193,7 +249,11 @@ def kalman_gain(Phi, Gam, Qn, C, precision) -> tuple[jnp.ndarray, jnp.ndarray, j
 
 
 def current_gain(P, C, precision):
-    """``M = P C' (C P C' + R)^-1 = (I + P C'R^-1C)^-1 P C' R^-1`` for the prediction
-    covariance ``P``, ``R^-1 = diag(precision)``: zero precision, zero column."""
-    n = P.shape[0]
-    return jnp.linalg.solve(jnp.eye(n) + P @ ((C.T * precision) @ C), P @ C.T * precision)
+    """``M = P C' (C P C' + R)^-1`` for the prediction covariance ``P``, ``R^-1 =
+    diag(precision)``: zero precision, zero column. Written ``M' = W (I + S W)^-1 C P``
+    with ``S = C P C'``, ``W = R^-1``: a system of the measurements' size, not the
+    state's, and no ``R`` (infinite where a point is masked)."""
+    m = C.shape[0]
+    CP = C @ P
+    S = CP @ C.T
+    return (precision[:, None] * jnp.linalg.solve(jnp.eye(m) + S * precision, CP)).T

@@ -10,9 +10,21 @@ import scipy.linalg as sla
 from helpers import OTHER, TS, random_params, setup
 
 from jaxdriver.experiment import TABLE5
-from jaxdriver.lqg import _core_filter, driver_gains, filter_covariance, register_buckets
+from jaxdriver.lqg import (
+    _core_filter,
+    core_dare_inputs,
+    driver_gains,
+    filter_covariance,
+    register_buckets,
+)
 from jaxdriver.plant import N_PLANT, core_states, driver_model, phi_times
-from jaxdriver.riccati import kalman_gain, lqr_gain, riccati_map, solve_dare
+from jaxdriver.riccati import (
+    kalman_gain,
+    lqr_gain,
+    riccati_map,
+    solve_dare,
+    solve_dare_factored,
+)
 
 
 def random_system(seed, n=7, m=2, p=3):
@@ -183,18 +195,15 @@ def test_driver_plant_filter_is_stable_across_the_search_box():
     its slow subspace and finished on a small DARE (1.7x faster) moved by 0.7-3e-9."""
     _, cond, _, kind = setup("A1", 10)
     pop = random_params(8, seed=3)
+    (nb,) = register_buckets(kind.sizes)
 
-    core = core_states(kind.sizes)
+    def inputs(p):  # the DARE that filter_covariance solves
+        return core_dare_inputs(driver_model(p, cond, kind, TS), kind.sizes, nb)
 
-    def inputs(p):  # the DARE that filter_covariance solves: the core state
-        m = driver_model(p, cond, kind, TS)
-        H = m.H_aligned[:, core]
-        cc = np.ix_(core, core)
-        return m.Phi[cc].T, (H.T * m.precision) @ H, (m.Gam @ m.Qn @ m.Gam.T)[cc]
-
-    A, G, H = jax.vmap(inputs)(pop)
-    solve = jax.jit(jax.vmap(lambda a, g, h: solve_dare(a, g, h).X))
-    X = np.asarray(solve(A, G, H))
+    A, G, L = jax.vmap(inputs)(pop)
+    H = L @ jnp.swapaxes(L, 1, 2)
+    solve = jax.jit(jax.vmap(lambda a, g, f: solve_dare_factored(a, g, f).X))
+    X = np.asarray(solve(A, G, L))
     rng = np.random.default_rng(0)
 
     def perturb(M, symmetric=False):
@@ -203,12 +212,34 @@ def test_driver_plant_filter_is_stable_across_the_search_box():
             E = E + np.swapaxes(E, 1, 2)
         return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
 
-    Xp = np.asarray(solve(perturb(A), perturb(G, True), perturb(H, True)))
+    Xp = np.asarray(solve(perturb(A), perturb(G, True), perturb(L)))
     for i in range(len(X)):
         scale = np.linalg.norm(X[i])
         res = np.asarray(riccati_map(jnp.asarray(X[i]), A[i], G[i], H[i])) - X[i]
         assert np.linalg.norm(res) < 1e-12 * scale
         assert np.linalg.norm(Xp[i] - X[i]) < 1e-10 * scale
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_factored_start_equals_the_dense_doubling(seed):
+    """H given by a low-rank factor (the first doubling steps on the factor): the same
+    solution as dense SDA and scipy, and the gradient to the factor is that of H = L L'."""
+    A, B, C, _, _ = random_system(seed, n=40, m=3, p=6)
+    L = np.random.default_rng(seed).normal(size=(40, 2))
+    G = C.T @ np.diag(np.random.default_rng(7).uniform(0.5, 2.0, 6)) @ C
+    At, Gt, Lt = map(jnp.asarray, (A.T, G, L))
+    fac = solve_dare_factored(At, Gt, Lt)
+    dense = solve_dare(At, Gt, Lt @ Lt.T)
+    ref = sla.solve_discrete_are(A.T, C.T, L @ L.T,
+                                 np.linalg.inv(np.diag(np.random.default_rng(7).uniform(
+                                     0.5, 2.0, 6))))
+    assert bool(fac.ok) and bool(dense.ok)
+    assert rel(fac.X, np.asarray(dense.X)) < 1e-12
+    assert rel(fac.X, ref) < 1e-9
+    W = np.random.default_rng(1).normal(size=(40, 40))
+    g_fac = jax.grad(lambda f: jnp.sum(solve_dare_factored(At, Gt, f).X * W))(Lt)
+    g_dense = jax.grad(lambda f: jnp.sum(solve_dare(At, Gt, f @ f.T).X * W))(Lt)
+    assert rel(g_fac, np.asarray(g_dense)) < 1e-10
 
 
 def test_gradient_matches_finite_differences():
