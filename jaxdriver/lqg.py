@@ -135,13 +135,12 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
                                   [partial(_core_filter, model, sizes, b) for b in buckets])
     Pi = jnp.zeros((n, n)).at[cc].set(Pi_c)
 
-    # The less-delayed channel's rows (the same in H and H_aligned) and precisions.
-    visual = np.arange(prec.shape[0]) < sizes.n_prev  # visual rows first, then vestibular
-    H = model.H_aligned
-    w = jnp.where(jnp.where(model.visual_first, visual, ~visual), prec, 0.0)
+    # The less-delayed channel's rows (the same in H and H_aligned): the visual ones or
+    # the two vestibular ones, whichever channel that is. They read only core states.
+    channels = np.arange(sizes.n_prev), np.arange(sizes.n_prev, prec.shape[0])
+    Hc = model.H_aligned[:, core]
     in_target = np.zeros(n, bool)
     in_target[target] = True
-    m = H.shape[0]
 
     def predict(X, hold_target):
         hold = jnp.asarray(in_target) & hold_target
@@ -150,13 +149,22 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
         Y = jnp.where(hold[:, None], Y.T, phi_times(Phi, sizes, Y.T))
         return Y + jnp.where(hold_target, Q_vehicle, Q)
 
+    def update_with(rows):
+        H, w = Hc[rows], prec[rows]
+
+        def update(X):
+            # X H'(R + H X H')^-1 H X with R^-1 = diag(w) = X H' (I + w H X H')^-1 w H X:
+            # a zero precision is no measurement, and the slope there is the right one.
+            HX = H @ X[core]
+            S = jnp.eye(rows.size) + w[:, None] * (HX[:, core] @ H.T)
+            X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
+            return 0.5 * (X + X.T)
+
+        return update
+
     def update(X):
-        # X H'(R + H X H')^-1 H X with R^-1 = diag(w) = X H' (I + w H X H')^-1 w H X:
-        # a zero precision is no measurement, and the slope there is the right one.
-        HX = H @ X
-        S = jnp.eye(m) + w[:, None] * (HX @ H.T)
-        X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
-        return 0.5 * (X + X.T)
+        return jax.lax.cond(model.visual_first, update_with(channels[0]),
+                            update_with(channels[1]), X)
 
     hold_later = ~model.visual_first
 
@@ -255,9 +263,8 @@ def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:
 
     P, ok_kf = filter_covariance(model, sizes)
     M = current_gain(P, model.H, model.precision)
-    IMH = jnp.eye(n) - M @ model.H
-    A_bar = IMH @ model.Phi
-    B_bar = IMH @ model.Gam[:, 0]
+    A_bar = model.Phi - M @ (model.H @ model.Phi)  # (I - M H) Phi
+    B_bar = model.Gam[:, 0] - M @ (model.H @ model.Gam[:, 0])
 
     # s_i = -K Phi^i, i = 0..d_max: the present from base time (filter-then-predict).
     def step(s, _):
