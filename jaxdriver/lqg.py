@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdriver.forcing import TARGET_FILTER
 from jaxdriver.plant import (
     CONTROLLED_STATES,
     FILTER_STATES,
@@ -22,7 +23,6 @@ from jaxdriver.plant import (
     register_states,
     target_states,
 )
-from jaxdriver.forcing import TARGET_FILTER
 from jaxdriver.riccati import current_gain, solve_dare, solve_dare_factored
 
 
@@ -258,7 +258,6 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
 
 
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:
-    n = model.Phi.shape[0]
     K, ok_lqr = preview_lqr_gain(model, q_delta, sizes)
 
     P, ok_kf = filter_covariance(model, sizes)
