@@ -125,14 +125,11 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     Q = model.Gam @ model.Qn @ model.Gam.T
     Q_vehicle = model.Gam[:, :3] @ model.Qn[:3, :3] @ model.Gam[:, :3].T  # no target noise
     cc = jnp.ix_(core, core)
+    # The shortest register length that holds the measured entries (up to n_p + 2:
+    # visual row n reads n and n + 1); a lax.map'ed member runs only its own branch.
     buckets = register_buckets(sizes)
-    if len(buckets) == 1:
-        Pi_c, ok = _core_filter(model, sizes, buckets[0])
-    else:  # a lax.map'ed member runs only its own branch
-        need = model.n_p + 3  # entries up to n_p + 2 are measured (visual row n: n, n + 1)
-        index = jnp.sum(jnp.asarray(buckets) < need)
-        Pi_c, ok = jax.lax.switch(jnp.minimum(index, len(buckets) - 1),
-                                  [partial(_core_filter, model, sizes, b) for b in buckets])
+    index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
+    Pi_c, ok = jax.lax.switch(index, [partial(_core_filter, model, sizes, b) for b in buckets])
     Pi = jnp.zeros((n, n)).at[cc].set(Pi_c)
 
     # The less-delayed channel's rows (the same in H and H_aligned): the visual ones or
@@ -229,8 +226,8 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     measurement has seen: ``Pi = T Pi_nb T' + q Psi Psi'``."""
     core = core_states(sizes)
     nr = sizes.n_reg
-    n_keep = core.size - nr + nb
     A, G, L = core_dare_inputs(model, sizes, nb)
+    n_keep = A.shape[0]
     sol = solve_dare_factored(A, G, L)
     Pi = jnp.linalg.solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
     Pi = 0.5 * (Pi + Pi.T)
