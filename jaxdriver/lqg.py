@@ -99,7 +99,7 @@ def preview_lqr_gain(model: DriverModel, q_delta, sizes: Sizes):
     return K, sol.ok
 
 
-def filter_covariance(model: DriverModel, sizes: Sizes):
+def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     """Steady-state prediction covariance ``P`` of the Kalman filter (§7) on the base-time
     state, by reorganised innovations instead of a DARE on the whole state.
 
@@ -116,7 +116,9 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     step (it is independent of the rest but for the visual measurements).
     The core DARE itself holds the register only up to the last measured preview point
     (``register_buckets``, ``_core_filter``): the entries beyond are the target
-    filter's predictions, added exactly afterwards.
+    filter's predictions, added exactly afterwards. ``core_cov``, where given, is that
+    covariance with its flag (``core_covariance``): it does not depend on the lag line's
+    length, so models that differ only there share it.
     Returns ``(P, ok)``.
     """
     n = model.Phi.shape[0]
@@ -124,13 +126,8 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     Phi, prec = model.Phi, model.precision
     Q = model.Gam @ model.Qn @ model.Gam.T
     Q_vehicle = model.Gam[:, :3] @ model.Qn[:3, :3] @ model.Gam[:, :3].T  # no target noise
-    cc = jnp.ix_(core, core)
-    # The shortest register length that holds the measured entries (up to n_p + 2:
-    # visual row n reads n and n + 1); a lax.map'ed member runs only its own branch.
-    buckets = register_buckets(sizes)
-    index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
-    Pi_c, ok = jax.lax.switch(index, [partial(_core_filter, model, sizes, b) for b in buckets])
-    Pi = jnp.zeros((n, n)).at[cc].set(Pi_c)
+    Pi_c, ok = core_covariance(model, sizes) if core_cov is None else core_cov
+    Pi = jnp.zeros((n, n)).at[jnp.ix_(core, core)].set(Pi_c)
 
     # The less-delayed channel's rows (the same in H and H_aligned): the visual ones or
     # the two vestibular ones, whichever channel that is. They read only core states.
@@ -176,6 +173,16 @@ def filter_covariance(model: DriverModel, sizes: Sizes):
     X = predict(Pi, jnp.asarray(False))
     X, _ = jax.lax.scan(step, X, jnp.arange(sizes.n_long))
     return X, ok & jnp.all(jnp.isfinite(X))
+
+
+def core_covariance(model: DriverModel, sizes: Sizes):
+    """Filtered covariance of the core state (``core_states``) at ``t - 1 - r`` from its
+    DARE, and the solve's flag: the register cut at the shortest length that holds the
+    measured entries (up to ``n_p + 2``: visual row ``n`` reads ``n`` and ``n + 1``);
+    a lax.map'ed member runs only its own branch."""
+    buckets = register_buckets(sizes)
+    index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
+    return jax.lax.switch(index, [partial(_core_filter, model, sizes, b) for b in buckets])
 
 
 # Register lengths of the core DARE on preview trials: its cost is cubic in the core
@@ -254,10 +261,11 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     return T @ Pi @ T.T + q * (Psi @ Psi.T), sol.ok
 
 
-def driver_gains(model: DriverModel, q_delta, sizes: Sizes) -> DriverGains:
+def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> DriverGains:
+    """The driver's gains on one trial; ``core_cov`` as in ``filter_covariance``."""
     K, ok_lqr = preview_lqr_gain(model, q_delta, sizes)
 
-    P, ok_kf = filter_covariance(model, sizes)
+    P, ok_kf = filter_covariance(model, sizes, core_cov)
     M = current_gain(P, model.H, model.precision)
     A_bar = model.Phi - M @ (model.H @ model.Phi)  # (I - M H) Phi
     B_bar = model.Gam[:, 0] - M @ (model.H @ model.Gam[:, 0])

@@ -33,10 +33,12 @@ in low-rank form: 87 ms, too little for the code and the thinner margins.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
 # Stop when one step changes X by less than this (relative). Convergence is quadratic
@@ -44,6 +46,13 @@ SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 
 # ~1e-20, and saves the one or two steps a tighter tolerance would spend on rounding.
 SDA_RTOL = 1e-10
 RESIDUAL_RTOL = 1e-8
+# Rank of A_k in the last doubling steps (``_low_rank_finish``; at most n / 3) and
+# how closely the low-rank factor must reproduce A_k (relative, Frobenius): to
+# rounding. Below MIN_LOW_RANK columns the factor does not fit the driver's filter
+# (~25 modes left), so smaller systems double densely throughout.
+LOW_RANK = 40
+MIN_LOW_RANK = 25
+LOW_RANK_RTOL = 1e-13
 SMITH_ITERS = 48  # Stein solve: rho(Ac)^(2^k) -> 0
 SMITH_RTOL = 1e-14  # adjoint Stein solve: stop when a step adds less than this
 
@@ -77,9 +86,69 @@ def _sda_factored_step(A, G, L):
     return A1, 0.5 * (G1 + G1.T), L1
 
 
-def _sda(A, G, H, L=None):
+def _dense_step(state):
+    k, Ak, Gk, Hk, _ = state
+    n = Ak.shape[0]
+    # The inverse and two products, not a solve with 2n right-hand sides: XLA's CPU
+    # triangular solves run at about half its matrix-product speed, so this step is
+    # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
+    # residuals and the scipy comparisons keep the same digits.)
+    Winv = jnp.linalg.inv(jnp.eye(n) + Gk @ Hk)
+    WA, WG = Winv @ Ak, Winv @ Gk
+    A1 = Ak @ WA
+    G1 = Gk + Ak @ WG @ Ak.T
+    H1 = Hk + Ak.T @ Hk @ WA
+    G1 = 0.5 * (G1 + G1.T)
+    H1 = 0.5 * (H1 + H1.T)
+    return k + 1, A1, G1, H1, _change(H1 - Hk, H1)
+
+
+def _change(dH, H):
+    return jnp.linalg.norm(dH) / jnp.maximum(jnp.linalg.norm(H), 1e-300)
+
+
+def _not_done(state):
+    k, *_, delta = state
+    return (k < SDA_MAX_ITERS) & (delta > SDA_RTOL)
+
+
+def _low_rank_finish(state, rank: int):
+    """The remaining doubling steps with ``A_k = U C V'`` of rank ``rank`` (``U, V``
+    fixed, ``C`` r x r): ``A_(k+1) = A_k W^-1 A_k`` keeps both factors, and the updates
+    of ``G`` and ``H`` are rank ``r``, so a step costs one LU and ``O(n^2 r)`` instead of
+    nine ``n x n`` products. Once the doubled horizon exceeds the delay lines, ``A_k``
+    has lost their rank (on the driver's preview filter ~25 of ~120 at 1e-14). The
+    factor is a range finder's; where ``U V'`` does not reproduce ``A_k`` to rounding,
+    the dense steps go on instead."""
+    k, A, G, H, delta = state
     n = A.shape[0]
-    eye = jnp.eye(n)
+    omega = jnp.asarray(np.random.default_rng(0).standard_normal((n, rank)))
+    U, _ = jnp.linalg.qr(A @ omega)
+    V = A.T @ U  # A ~ U V'
+    fits = _change(A - U @ V.T, A) <= LOW_RANK_RTOL
+
+    def step(s):
+        k, C, Gk, Hk, _ = s
+        X = jnp.linalg.solve(jnp.eye(n) + Gk @ Hk, jnp.concatenate([U, Gk @ V], axis=1))
+        X1, X2 = X[:, :rank], X[:, rank:]  # W^-1 U, W^-1 G V
+        dG = C @ (V.T @ X2) @ C.T
+        dH = C.T @ (U.T @ (Hk @ X1)) @ C
+        dH = V @ (0.5 * (dH + dH.T)) @ V.T
+        H1 = Hk + dH
+        return k + 1, C @ (V.T @ X1) @ C, Gk + U @ (0.5 * (dG + dG.T)) @ U.T, H1, _change(dH, H1)
+
+    def low_rank(s):
+        return jax.lax.while_loop(_not_done, step, (k, jnp.eye(rank), G, H, delta))[3]
+
+    def dense(s):
+        return jax.lax.while_loop(_not_done, _dense_step, s)[3]
+
+    return jax.lax.cond(fits, low_rank, dense, state), fits
+
+
+def _sda(A, G, H, L=None, rank: int | None = None):
+    """The doubling; returns ``X`` and whether its last steps ran in low rank."""
+    n = A.shape[0]
     k0 = 0
     if L is not None:
         # The first steps with H of low rank (its factor L), while the factor stays
@@ -88,30 +157,24 @@ def _sda(A, G, H, L=None):
             A, G, L = _sda_factored_step(A, G, L)
             k0 += 1
         H = L @ L.T
+    if rank is None:
+        rank = min(LOW_RANK, n // 3)
+        low_rank = rank >= MIN_LOW_RANK
+    else:
+        low_rank = rank <= n // 3
+    # Dense until the doubled horizon 2^k has passed the shift lines (shorter than n)
+    # twice over; then with A_k in low rank.
+    k_switch = max(k0, math.ceil(math.log2(2 * n))) if low_rank else SDA_MAX_ITERS
 
-    def cond(state):
-        k, _, _, _, delta = state
-        return (k < SDA_MAX_ITERS) & (delta > SDA_RTOL)
+    def dense_until_switch(s):
+        return (s[0] < k_switch) & _not_done(s)
 
-    def body(state):
-        k, Ak, Gk, Hk, _ = state
-        # The inverse and two products, not a solve with 2n right-hand sides: XLA's CPU
-        # triangular solves run at about half its matrix-product speed, so this step is
-        # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
-        # residuals and the scipy comparisons keep the same digits.)
-        Winv = jnp.linalg.inv(eye + Gk @ Hk)
-        WA, WG = Winv @ Ak, Winv @ Gk
-        A1 = Ak @ WA
-        G1 = Gk + Ak @ WG @ Ak.T
-        H1 = Hk + Ak.T @ Hk @ WA
-        G1 = 0.5 * (G1 + G1.T)
-        H1 = 0.5 * (H1 + H1.T)
-        delta = jnp.linalg.norm(H1 - Hk) / jnp.maximum(jnp.linalg.norm(H1), 1e-300)
-        return k + 1, A1, G1, H1, delta
-
-    init = (k0, A, G, H, jnp.asarray(jnp.inf, A.dtype))
-    _, _, _, X, _ = jax.lax.while_loop(cond, body, init)
-    return X
+    state = (k0, A, G, H, jnp.asarray(jnp.inf, A.dtype))
+    state = jax.lax.while_loop(dense_until_switch, _dense_step, state)
+    if not low_rank:
+        return state[3], jnp.asarray(False)
+    return jax.lax.cond(state[4] > SDA_RTOL, lambda s: _low_rank_finish(s, rank),
+                        lambda s: (s[3], jnp.asarray(False)), state)
 
 
 def _check(X, A, G, H):
@@ -121,7 +184,7 @@ def _check(X, A, G, H):
 
 
 def _solve_impl(A, G, H, L=None):
-    X = _sda(A, G, H, L)
+    X, _ = _sda(A, G, H, L)
     ok = _check(X, A, G, H)
     return RiccatiSolution(jnp.where(ok, X, jnp.zeros_like(X)), ok)
 

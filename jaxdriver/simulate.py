@@ -21,6 +21,8 @@ measurement, are corrected exactly by an equivalent initial estimator state.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import operator
 from typing import NamedTuple
@@ -40,7 +42,7 @@ from jaxdriver.experiment import (
     params_for_vehicle,
 )
 from jaxdriver.forcing import generate_forcing
-from jaxdriver.lqg import DriverGains, driver_gains
+from jaxdriver.lqg import DriverGains, core_covariance, driver_gains
 from jaxdriver.plant import (
     Conditions,
     TrialKind,
@@ -152,17 +154,20 @@ def _conv(a, b, n: int):
 
 def series_inverse(a, N: int):
     """First N coefficients of ``1 / a(z)`` (``a[0] = 1``) by Newton's iteration,
-    ``g <- g (2 - a g)``, which doubles the number of exact coefficients each step.
-    Both products of a step keep ``n`` coefficients of an ``n``-term by an ``n/2``-term
-    sequence, so their transforms need only ``1.5 n`` points, and share that of ``g``."""
+    ``g <- g - g (a g - 1)``, which doubles the number of exact coefficients each step.
+    From ``n/2`` exact coefficients to ``n``: ``a g - 1`` vanishes below ``n/2`` and only
+    its coefficients ``n/2 .. n-1`` are needed (a middle product: a cyclic product of
+    length ``n`` wraps only onto the low ones), and the correction is the first ``n/2``
+    coefficients of ``g`` times those. Both products fit ``n`` points and share the
+    transform of ``g``."""
     g = jnp.ones(1) / a[0]
     n = 1
     while n < N:
         n_old, n = n, min(2 * n, N)
-        L = fft_size(n + n_old - 1)
+        L = fft_size(n)
         G = jnp.fft.rfft(g, L)
-        ag = jnp.fft.irfft(jnp.fft.rfft(a[:n], L) * G, L)[:n]
-        g = jnp.fft.irfft(G * jnp.fft.rfft((-ag).at[0].add(2.0), L), L)[:n]
+        e = jnp.fft.irfft(jnp.fft.rfft(a[:n], L) * G, L)[n_old:n]
+        g = jnp.concatenate([g, -jnp.fft.irfft(G * jnp.fft.rfft(e, L), L)[: n - n_old]])
     return g
 
 
@@ -217,47 +222,91 @@ def _target_terms(gains: DriverGains, kind: TrialKind, F0):
     return ws[0], x_corr, anticausal
 
 
+# Lag-line lengths the estimator's responses are computed at, besides the whole: a
+# member whose relative delay fits a shorter line gets the same responses from it (the
+# slots beyond its lag are dead: nothing reads them and no innovation reaches the rest
+# through them), at a fraction of the cost. A lax.map'ed member runs only its own
+# length; under vmap every one runs.
+LAG_BUCKETS = (8,)
+
+
+def lag_buckets(sizes) -> tuple[int, ...]:
+    """The lag-line lengths ``_loop`` chooses from, shortest first, the whole one last."""
+    return tuple(sorted({b for b in LAG_BUCKETS if b < sizes.n_long} | {sizes.n_long}))
+
+
 def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind, Ts: float,
           noise=None):
     N = sig.f_t.shape[0]
     sizes = kind.sizes
     p, admitted = guard(p, kind, Ts)
-    model = driver_model(p, cond, kind, Ts)
-    gains = driver_gains(model, p.q_delta, sizes)
     world = world_model(cond, p.w_nm, p.z_nm, Ts)
 
     # World responses to a command impulse: outputs at t >= 1 are C A^(t-1) B_u.
     rows_w = markov_sequence(world.C, world.A, world.B[:, :1], N - 1)[:, :, 0]
     h_u = jnp.concatenate([jnp.zeros((1, 5)), rows_w])  # (N, 5): y, psi, a_ve, w_ve, delta
 
-    n_prev = sizes.n_prev
-    M = gains.M
-    dist = cond.U * Ts * model.n_points
-    cols = [
-        -M[:, :n_prev].sum(1),  # y, through every preview point
-        -M[:, :n_prev] @ dist,  # psi
-        M[:, n_prev],  # a_ve
-        M[:, n_prev + 1],  # w_ve
-        gains.B_bar,  # past command
-    ]
-    S = n_prev - 1
+    S = sizes.n_prev - 1
+    F0 = None
     if kind.has_target:
         _, T_t = effective_preview(kind.uses_preview, p)
         F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
-        w0, x_corr, anticausal = _target_terms(gains, kind, F0)
-        cols += [w0, x_corr]
-    R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
+
+    # The estimator on the shortest lag line that holds the relative delay; its core
+    # covariance does not depend on the line, so it is solved once, outside.
+    kinds = [dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=b))
+             for b in lag_buckets(sizes)]
+    model = driver_model(p, cond, kinds[0], Ts)
+    core_cov = core_covariance(model, kinds[0].sizes)
+    measurement = None if noise is None else noise[1]
+
+    def responses(kind_b):
+        model_b = driver_model(p, cond, kind_b, Ts)
+        gains = driver_gains(model_b, p.q_delta, kind_b.sizes, core_cov)
+        M = gains.M
+        n_prev = sizes.n_prev
+        dist = cond.U * Ts * model_b.n_points
+        cols = [
+            -M[:, :n_prev].sum(1),  # y, through every preview point
+            -M[:, :n_prev] @ dist,  # psi
+            M[:, n_prev],  # a_ve
+            M[:, n_prev + 1],  # w_ve
+            gains.B_bar,  # past command
+        ]
+        anticausal = jnp.zeros(S)
+        if F0 is not None:
+            w0, x_corr, anticausal = _target_terms(gains, kind_b, F0)
+            cols += [w0, x_corr]
+        R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
+        q_v = jnp.zeros(N)
+        if measurement is not None:  # measurement noise enters at the measurement time
+            def kf(x, mv):
+                x = gains.A_bar @ x + mv
+                return x, gains.kappa0 @ x
+
+            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), measurement @ M.T)
+        return R, anticausal, gains.kappa, gains.ok, q_v
+
+    index = jnp.sum(jnp.asarray(lag_buckets(sizes)) < model.rel_lag)
+    R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(
+        index, [functools.partial(responses, kb) for kb in kinds])
 
     L = fft_length(N, kind)
     if sig.free.shape[-1] != L // 2 + 1:
         raise ValueError("the trial signals were prepared for another trial kind "
                          "(trial_signals(cond, kind, ...) with this kind)")
     k = jnp.arange(L // 2 + 1)
-    z_inv = jnp.exp(-2j * jnp.pi * k / L)  # spectrum of a one-sample delay
+
+    def shift(i):
+        # Spectrum of an i-sample delay, z^-i; the exponent reduced mod L in integers
+        # (a complex power z_inv**i costs ~20x more).
+        return jnp.exp((-2j * jnp.pi / L) * ((k * i) % L))
+
+    z_inv = shift(1)
 
     def delay_op(d):
         i, f = split_delay(d)
-        return z_inv**i * ((1 - f) + f * z_inv)
+        return shift(i) * ((1 - f) + f * z_inv)
 
     alpha_v = delay_op(p.tau_vi / Ts)
     alpha_e = delay_op(p.tau_ve / Ts)
@@ -270,7 +319,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     D = model.D
     j = jnp.arange(sizes.d_max)
     t = jnp.arange(N)
-    kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(gains.kappa)
+    kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(kappa)
     known = jnp.where(t > D, R[jnp.clip(t - D - 1, 0, N - 1), 4], 0.0)
     through_world = alpha_v * (r_y * h_y + r_psi * h_psi) + alpha_e * (r_a * h_a + r_w * h_w)
 
@@ -284,7 +333,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
         # are taken out in time.
         G = jnp.concatenate([anticausal, R[:, 5]])
         F0_s, G_s = F(jnp.stack([F0, G]))
-        drive = z_inv**S * drive + alpha_v * F0_s * G_s
+        drive = shift(S) * drive + alpha_v * F0_s * G_s
         early = jnp.convolve(F0[:S], anticausal)[:S]  # S = n_prev - 1 >= 2
         late_by = p.tau_vi / Ts
     tw, drive = jnp.fft.irfft(jnp.stack([through_world, drive]), L)
@@ -297,20 +346,13 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
         drive = drive[:N]
     process = None
     if noise is not None:  # process noise enters the world, not the driver's knowledge
-        process, measurement = noise
-        drive = drive + _conv(tw, process, N)
-
-        def kf(x, mv):
-            x = gains.A_bar @ x + mv
-            return x, gains.kappa0 @ x
-
-        _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), measurement @ M.T)
-        drive = drive + q_v  # measurement noise enters at the measurement time
+        process = noise[0]
+        drive = drive + _conv(tw, process, N) + q_v
 
     command = _conv(series_inverse((-loop).at[0].add(1.0), N), drive, N)
     applied = command if process is None else command + process
     delta = jnp.fft.irfft(h_delta * F(applied), L)[:N]
-    ok = admitted & gains.ok & jnp.all(jnp.isfinite(delta))
+    ok = admitted & gains_ok & jnp.all(jnp.isfinite(delta))
     return Prediction(jnp.where(ok, delta, 0.0), jnp.where(ok, command, 0.0), ok)
 
 

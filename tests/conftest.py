@@ -1,4 +1,16 @@
 """Loaded by pytest before any test module: jaxdriver's thread settings (single-threaded
 OpenBLAS, one JAX device per core) must precede scipy's import to take effect."""
 
+import jax
+import pytest
+
 import jaxdriver  # noqa: F401
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_compilation_caches():
+    """Each test module leaves empty compilation caches behind: every compiled program
+    holds memory mappings, and the whole suite's together came near the kernel's limit
+    per process (vm.max_map_count, 65530 here; XLA's compiler then crashed)."""
+    yield
+    jax.clear_caches()

@@ -9,6 +9,7 @@ import pytest
 import scipy.linalg as sla
 from helpers import OTHER, TS, random_params, setup
 
+from jaxdriver import riccati
 from jaxdriver.experiment import TABLE5
 from jaxdriver.lqg import (
     _core_filter,
@@ -274,3 +275,45 @@ def test_failure_is_a_flag_not_nan():
     g = jax.grad(lambda a: jnp.sum(jax.vmap(solve_dare, in_axes=(0, None, None))(
         a, jnp.asarray(B @ B.T), jnp.asarray(Q)).X))(As)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_low_rank_finish_equals_the_dense_doubling():
+    """The last doubling steps with A_k in low rank (``riccati._low_rank_finish``) on the
+    driver's preview filter, for parameter sets across the search box and every
+    register length that has them: the factor fits and is used, the residual is at
+    rounding, the solution is dense doubling's, and data perturbed at rounding level
+    move it no more than they move dense doubling's (< 1e-10, as above). With too small
+    a rank the factor does not fit and the dense steps go on: the same solution."""
+    _, cond, _, kind = setup("A7", 10)
+    pop = random_params(8, seed=3)
+    rng = np.random.default_rng(0)
+
+    def perturb(M, symmetric=False):
+        E = rng.normal(size=M.shape)
+        if symmetric:
+            E = E + np.swapaxes(E, 1, 2)
+        return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
+
+    def sda(rank=None):
+        return jax.jit(jax.vmap(lambda a, g, f: riccati._sda(a, g, f @ f.T, f, rank=rank)))
+
+    low, dense, too_small = sda(), sda(10**6), sda(12)
+    lengths = [nb for nb in register_buckets(kind.sizes)
+               if nb + 30 >= 3 * riccati.MIN_LOW_RANK]
+    assert len(lengths) >= 6
+    for nb in lengths:
+        A, G, L = jax.vmap(lambda p, nb=nb: core_dare_inputs(
+            driver_model(p, cond, kind, TS), kind.sizes, nb))(pop)
+        X, used = low(A, G, L)
+        X_dense, used_dense = dense(A, G, L)
+        X_small, used_small = too_small(A, G, L)
+        assert np.all(used) and not np.any(used_dense) and not np.any(used_small)
+        assert rel(X_small, np.asarray(X_dense)) < 1e-14
+        Xp, _ = low(perturb(A), perturb(G, True), perturb(L))
+        H = L @ jnp.swapaxes(L, 1, 2)
+        for i in range(len(X)):
+            scale = np.linalg.norm(X_dense[i])
+            res = np.asarray(riccati_map(X[i], A[i], G[i], H[i]) - X[i])
+            assert np.linalg.norm(res) < 1e-12 * scale
+            assert np.linalg.norm(np.asarray(X[i] - X_dense[i])) < 1e-10 * scale
+            assert np.linalg.norm(np.asarray(Xp[i] - X[i])) < 1e-10 * scale

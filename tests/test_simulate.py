@@ -20,12 +20,14 @@ from helpers import (
     setup,
 )
 
+from jaxdriver import simulate
 from jaxdriver.experiment import PARAM_NAMES, TABLE5
 from jaxdriver.plant import Sizes
 from jaxdriver.simulate import (
     _loop,
     map_population,
     markov_sequence,
+    predict,
     series_inverse,
     trial_signals,
 )
@@ -68,6 +70,24 @@ def test_noisy_simulation_matches_reference_loop():
     theirs = ref.simulate_loop(*reference_args(trial), forcing(trial, N), TS,
                                process_noise=w, measurement_noise=v)
     assert rel(ours.delta, theirs["delta"]) < 1e-8
+
+
+def test_short_lag_line_equals_the_whole_line(monkeypatch):
+    """The estimator on the shortest lag line that holds the relative delay (the
+    simulation's lag buckets) gives the whole line's prediction: relative delays at a
+    bucket's end, on and off the grid, just past it, and either channel the more
+    delayed."""
+    p, cond, sig, kind = setup("A6", N)
+    b = simulate.lag_buckets(kind.sizes)[0]
+    assert b < kind.sizes.n_long
+    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
+    whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    for lag in (0.0, b, b + 0.5, b + 1, -b - 0.5):  # tau_ve - tau_vi, samples
+        q = p.replace(tau_vi=0.1 + max(-lag, 0) * TS, tau_ve=0.1 + max(lag, 0) * TS)
+        a, w = short(q), whole(q)
+        assert bool(a.ok) and bool(w.ok)
+        assert rel(a.delta, np.asarray(w.delta)) < 1e-12, lag
 
 
 def test_register_padding_leaves_prediction_unchanged():
