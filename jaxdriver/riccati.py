@@ -16,19 +16,21 @@ poison a vmapped batch.
 
 The driver's filter (lqg.filter_covariance) solves its DARE on the core state only
 (on a preview trial the plant and the measured part of the register, at most 154 states
-instead of 216), the lag line coming from Riccati steps.
+instead of 216), the lag line coming from Riccati steps. Its first doubling steps run
+on the factor of the low-rank process noise (``solve_dare_factored``), its last ones
+with the doubled matrix ``A_k`` in low rank once the horizon has flushed the shift lines
+(``_low_rank_finish``): ``G`` and ``H`` stay dense and exact, only ``A_k = U V'`` is
+factored, and only where the factor reproduces it to rounding (else the dense steps go
+on). On the preview core (n = 123, one core) that took the DARE from ~22 to ~15 ms, and
+rounding-level perturbations of the data move the solution as little as before.
 Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
 the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
-float32 doubling, 6e-6 relative error before any refinement; and finishing on the slow
-subspace once the doubled matrix has lost rank (after 5-8 of the 15 steps the delay
-lines are flushed and ~23 modes remain; a 40-dimensional DARE then gives the rest),
-65 ms, but with an orthonormal basis of that subspace it amplifies rounding about
-1000x on ill-conditioned parameter sets, which
-``test_driver_plant_filter_is_stable_across_the_search_box`` rejects. A basis of the
-doubled matrix's own columns (interpolative decomposition: it keeps the states'
-scaling, and G spans ten orders of magnitude) is stable, but matching plain doubling's
-residuals across the search box then takes one more full step and the remaining steps
-in low-rank form: 87 ms, too little for the code and the thinner margins.
+float32 doubling, 6e-6 relative error before any refinement; and finishing on a small
+DARE in the slow subspace (G and H projected on it as well), 65 ms, but with an
+orthonormal basis of that subspace it amplifies rounding about 1000x on ill-conditioned
+parameter sets, which ``test_driver_plant_filter_is_stable_across_the_search_box``
+rejects; a basis of the doubled matrix's own columns (interpolative decomposition) was
+stable but gained little.
 """
 
 from __future__ import annotations

@@ -186,6 +186,14 @@ def test_phi_times_is_the_product():
             assert np.abs(np.asarray(phi_times(Phi, kind.sizes, X) - Phi @ X)).max() < 1e-14
 
 
+def perturb(M, rng, symmetric=False):
+    """A stack of matrices with each entry moved at rounding level (1e-15, relative)."""
+    E = rng.normal(size=M.shape)
+    if symmetric:
+        E = E + np.swapaxes(E, 1, 2)
+    return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
+
+
 def test_driver_plant_filter_is_stable_across_the_search_box():
     """The Kalman DARE on the driver plant (its core state, what filter_covariance
     solves), for parameter sets across the search box
@@ -206,14 +214,7 @@ def test_driver_plant_filter_is_stable_across_the_search_box():
     solve = jax.jit(jax.vmap(lambda a, g, f: solve_dare_factored(a, g, f).X))
     X = np.asarray(solve(A, G, L))
     rng = np.random.default_rng(0)
-
-    def perturb(M, symmetric=False):
-        E = rng.normal(size=M.shape)
-        if symmetric:
-            E = E + np.swapaxes(E, 1, 2)
-        return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
-
-    Xp = np.asarray(solve(perturb(A), perturb(G, True), perturb(L)))
+    Xp = np.asarray(solve(perturb(A, rng), perturb(G, rng, True), perturb(L, rng)))
     for i in range(len(X)):
         scale = np.linalg.norm(X[i])
         res = np.asarray(riccati_map(jnp.asarray(X[i]), A[i], G[i], H[i])) - X[i]
@@ -287,13 +288,6 @@ def test_low_rank_finish_equals_the_dense_doubling():
     _, cond, _, kind = setup("A7", 10)
     pop = random_params(8, seed=3)
     rng = np.random.default_rng(0)
-
-    def perturb(M, symmetric=False):
-        E = rng.normal(size=M.shape)
-        if symmetric:
-            E = E + np.swapaxes(E, 1, 2)
-        return jnp.asarray(np.asarray(M) * (1 + 1e-15 * E))
-
     def sda(rank=None):
         return jax.jit(jax.vmap(lambda a, g, f: riccati._sda(a, g, f @ f.T, f, rank=rank)))
 
@@ -309,7 +303,7 @@ def test_low_rank_finish_equals_the_dense_doubling():
         X_small, used_small = too_small(A, G, L)
         assert np.all(used) and not np.any(used_dense) and not np.any(used_small)
         assert rel(X_small, np.asarray(X_dense)) < 1e-14
-        Xp, _ = low(perturb(A), perturb(G, True), perturb(L))
+        Xp, _ = low(perturb(A, rng), perturb(G, rng, True), perturb(L, rng))
         H = L @ jnp.swapaxes(L, 1, 2)
         for i in range(len(X)):
             scale = np.linalg.norm(X_dense[i])
