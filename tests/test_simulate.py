@@ -3,6 +3,7 @@ and against invariants: register padding, continuity off the grid, gradients,
 vmap, infeasible members, driver noise."""
 
 import dataclasses
+import functools
 
 import dense_reference as ref
 import jax
@@ -33,6 +34,9 @@ from jaxdriver.simulate import (
 )
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
+# The invariant tests on preview trials (A7, A14: one kind) share this length, and so
+# their compiled predictions.
+GRAD_N = 600
 
 
 def rel(a, b):
@@ -102,7 +106,7 @@ def test_register_padding_leaves_prediction_unchanged():
 
 @pytest.mark.parametrize("name", ["tau_vi", "tau_ve", "T_t", "T_p"])
 def test_continuous_across_grid_points(name):
-    p, cond, sig, kind = setup("A14", 800)
+    p, cond, sig, kind = setup("A14", GRAD_N)
     grid_value = float(getattr(p, name))  # Table 5 values lie on the 0.01 s grid
     eps = 1e-9
     below, at, above = (predict_jit(p.replace(**{name: grid_value + d}), cond,
@@ -119,17 +123,25 @@ def test_continuous_across_grid_points(name):
 GRID = ("tau_vi", "tau_ve", "T_t", "T_p")
 
 
-@pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
-def test_gradient_matches_finite_differences(off_grid):
-    p, cond, sig, kind = setup("A14", 600)
-    if off_grid:
-        p = p.replace(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
-    weights = jnp.asarray(np.random.default_rng(0).normal(size=600))
+@functools.lru_cache(maxsize=None)
+def gradient_case():
+    """A14, Table 5, and a weighted sum of its prediction with the jitted gradient:
+    one compile for the on- and off-grid cases."""
+    p, cond, sig, kind = setup("A14", GRAD_N)
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=GRAD_N))
 
     def loss(q):
         return jnp.sum(weights * predict_jit(q, cond, sig, kind, TS).delta)
 
-    grad = jax.jit(jax.grad(loss))(p)
+    return p, loss, jax.jit(jax.grad(loss))
+
+
+@pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
+def test_gradient_matches_finite_differences(off_grid):
+    p, loss, grad_fn = gradient_case()
+    if off_grid:
+        p = p.replace(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
+    grad = grad_fn(p)
     for name in PARAM_NAMES:
         x = float(getattr(p, name))
         h = 1e-6 * max(abs(x), 0.01)
@@ -177,7 +189,7 @@ def test_population_split_over_devices_equals_the_loop(batch_size):
 
 
 def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
-    p0, cond, sig, kind = setup("A7", 400)
+    p0, cond, sig, kind = setup("A7", GRAD_N)
     pop = jax.tree.map(lambda x: jnp.stack([x] * 5), p0)
     # q_delta = 0: no steering cost, the LQR has no solution; NaN: a broken member;
     # tau_vi = 0.6 s: physical, but longer than the delay lines sized from the bounds.
