@@ -254,11 +254,12 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
 
     # The estimator on the shortest lag line that holds the relative delay; its core
     # covariance does not depend on the line, so it is solved once, outside.
+    lengths = lag_buckets(sizes)
     kinds = [dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=b))
-             for b in lag_buckets(sizes)]
+             for b in lengths]
     model = driver_model(p, cond, kinds[0], Ts)
     core_cov = core_covariance(model, kinds[0].sizes)
-    measurement = None if noise is None else noise[1]
+    process, measurement = (None, None) if noise is None else noise
 
     def responses(kind_b):
         model_b = driver_model(p, cond, kind_b, Ts)
@@ -287,7 +288,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
             _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), measurement @ M.T)
         return R, anticausal, gains.kappa, gains.ok, q_v
 
-    index = jnp.sum(jnp.asarray(lag_buckets(sizes)) < model.rel_lag)
+    index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
     R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(
         index, [functools.partial(responses, kb) for kb in kinds])
 
@@ -344,9 +345,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
                  - fractional_delay(early, late_by - S, N))
     else:
         drive = drive[:N]
-    process = None
     if noise is not None:  # process noise enters the world, not the driver's knowledge
-        process = noise[0]
         drive = drive + _conv(tw, process, N) + q_v
 
     command = _conv(series_inverse((-loop).at[0].add(1.0), N), drive, N)
