@@ -13,7 +13,9 @@ with the Table 5 parameters, side by side in one run:
       (``prepare(..., bounds=NARROW)``): the fixed shapes, and so the cost, follow the
       bounds on the delays and the preview time.
 
-Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
+Each of (a), (b), (c), (e), (f) is the best of three runs (every run's time of (a)
+and (c) is in the JSON); (d), ~40 s a run, is run once, so (d)/(c) errs on the
+high side. Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
 
 The baseline runs in a child process with OpenBLAS's default threads (both cores for
@@ -68,14 +70,20 @@ from jaxdriver.simulate import (  # noqa: E402
 )
 
 
-def timed(fn, repeat=1):
-    best = np.inf
+# Each timing is the best of REPEAT runs, the baseline's as well as jaxdriver's: the
+# machines are shared, and one run of the same code varies by 20 % and more.
+REPEAT = 3
+
+
+def timed(fn, repeat=REPEAT):
+    """``(best seconds, output, every run's seconds)`` of ``fn`` run ``repeat`` times."""
+    runs = []
     out = None
     for _ in range(repeat):
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+        runs.append(time.perf_counter() - t0)
+    return min(runs), out, runs
 
 
 def experiment(duration, Ts, seed=0):
@@ -112,17 +120,22 @@ SIGNALS = ("f_t", "f_v", "f_v_dot", "f_w")
 
 
 def baseline(exp):
-    """(a): the scipy reference of every trial; returns (seconds, {trial: delta})."""
-    t0 = time.perf_counter()
-    out = {}
-    for name, trial in exp.trials.items():
-        spec = trial.spec
-        signals = {k: getattr(trial, k) for k in SIGNALS}
-        veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r", "I",
-                                                     "G", "U")}
-        out[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
-                                  spec.W_t, spec.W_v, spec.W_w, spec.preview, signals, exp.Ts)
-    return time.perf_counter() - t0, out
+    """(a): the scipy reference of every trial, REPEAT times; returns (every run's
+    seconds, {trial: delta})."""
+    runs = []
+    for _ in range(REPEAT):
+        t0 = time.perf_counter()
+        out = {}
+        for name, trial in exp.trials.items():
+            spec = trial.spec
+            signals = {k: getattr(trial, k) for k in SIGNALS}
+            veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r",
+                                                         "I", "G", "U")}
+            out[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
+                                      spec.W_t, spec.W_v, spec.W_w, spec.preview, signals,
+                                      exp.Ts)
+        runs.append(time.perf_counter() - t0)
+    return runs, out
 
 
 def baseline_in_child(exp):
@@ -136,7 +149,7 @@ def baseline_in_child(exp):
         subprocess.run([sys.executable, __file__, "--baseline-child", tmp], env=env,
                        check=True)
         res = np.load(Path(tmp) / "out.npz")
-        return float(res["seconds"]), {n: res[n] for n in exp.trials}
+        return [float(s) for s in res["seconds"]], {n: res[n] for n in exp.trials}
 
 
 def _baseline_child(tmp):
@@ -165,8 +178,9 @@ def main():
           f"{jax.device_count()} JAX device(s)", flush=True)
 
     # (a) baseline
-    t_a, ref_delta = baseline_in_child(exp)
-    print(f"(a) scipy baseline: {t_a:.2f} s", flush=True)
+    runs_a, ref_delta = baseline_in_child(exp)
+    t_a = min(runs_a)
+    print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
 
     prepared = prepare(exp)
     single = params_by_vehicle(TABLE5, prepared.vehicles)
@@ -174,7 +188,7 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_b(single, prepared))
     compile_b = time.perf_counter() - t0
-    t_b, out_b = timed(lambda: f_b(single, prepared), repeat=3)
+    t_b, out_b, _ = timed(lambda: f_b(single, prepared))
     err = max(np.abs(np.asarray(out_b[n].delta) - ref_delta[n]).max() / np.abs(ref_delta[n]).max()
               for n in exp.trials)
     print(f"(b) jaxdriver single: {t_b:.3f} s (compile {compile_b:.1f} s); max rel. diff to "
@@ -185,9 +199,9 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0
-    t_c, _ = timed(lambda: f_c(pop, prepared))
-    print(f"(c) population: {t_c:.2f} s total, {t_c / pop_size * 1e3:.1f} ms per member",
-          flush=True)
+    t_c, _, runs_c = timed(lambda: f_c(pop, prepared))
+    print(f"(c) population: {t_c:.2f} s total (best of {_runs(runs_c)}), "
+          f"{t_c / pop_size * 1e3:.1f} ms per member", flush=True)
 
     weights = {n: jnp.asarray(np.random.default_rng(1).normal(size=t.n_samples))
                for n, t in exp.trials.items()}
@@ -201,7 +215,7 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
-    t_d, _ = timed(lambda: f_d(pop))
+    t_d, _, runs_d = timed(lambda: f_d(pop), repeat=1)  # ~40 s a run: once
     print(f"(d) value_and_grad: {t_d:.2f} s total, {t_d / pop_size * 1e3:.1f} ms per member",
           flush=True)
 
@@ -211,7 +225,7 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_c(pop_f, prep_f))
     compile_f = time.perf_counter() - t0
-    t_f, _ = timed(lambda: f_c(pop_f, prep_f))
+    t_f, _, _ = timed(lambda: f_c(pop_f, prep_f))
     sizes_f = {g.kind.sizes.n_state for g in prep_f.groups}
     sizes_c = {g.kind.sizes.n_state for g in prepared.groups}
     print(f"(f) population, narrower box: {t_f / pop_size * 1e3:.1f} ms per member "
@@ -226,7 +240,7 @@ def main():
         single_c = params_by_vehicle(TABLE5, prep_c.vehicles)
         f_e = jax.jit(predict_experiment)
         jax.block_until_ready(f_e(single_c, prep_c))
-        t_e, out_e = timed(lambda: f_e(single_c, prep_c), repeat=3)
+        t_e, out_e, _ = timed(lambda: f_e(single_c, prep_c))
         vafs = {n: vaf(np.asarray(out_b[n].delta)[::m], np.asarray(out_e[n].delta))
                 for n in exp.trials}
         worst = min(vafs, key=vafs.get)
@@ -242,12 +256,15 @@ def main():
                    "baseline_openblas_threads": _USER_OPENBLAS or os.cpu_count(),
                    "machine": platform.processor() or platform.machine(),
                    "jax": jax.__version__},
+        "repeat": REPEAT,
         "a_scipy_baseline_s": t_a,
+        "a_runs_s": runs_a,
         "b_single_s": t_b,
         "b_compile_s": compile_b,
         "b_max_rel_diff_to_baseline": err,
         "c_population_total_s": t_c,
         "c_per_member_s": t_c / pop_size,
+        "c_runs_s": runs_c,
         "c_compile_s": compile_c,
         "d_value_and_grad_total_s": t_d,
         "d_per_member_s": t_d / pop_size,
@@ -271,6 +288,10 @@ def main():
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
+
+
+def _runs(runs):
+    return ", ".join(f"{t:.2f}" for t in runs) + " s"
 
 
 if __name__ == "__main__":
