@@ -13,9 +13,9 @@ with the Table 5 parameters, side by side in one run:
       (``prepare(..., bounds=NARROW)``): the fixed shapes, and so the cost, follow the
       bounds on the delays and the preview time.
 
-Each of (a), (b), (c), (e), (f) is the best of three runs (every run's time of (a)
-and (c) is in the JSON); (d), ~40 s a run, is run once, so (d)/(c) errs on the
-high side. Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
+Each timing is the best of three runs, the baseline's as well as jaxdriver's (every
+run of (a), (c) and (d) is in the JSON). Prints a table and writes
+benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
 
 The baseline runs in a child process with OpenBLAS's default threads (both cores for
@@ -215,9 +215,9 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
-    t_d, _, runs_d = timed(lambda: f_d(pop), repeat=1)  # ~40 s a run: once
-    print(f"(d) value_and_grad: {t_d:.2f} s total, {t_d / pop_size * 1e3:.1f} ms per member",
-          flush=True)
+    t_d, _, runs_d = timed(lambda: f_d(pop))
+    print(f"(d) value_and_grad: {t_d:.2f} s total (best of {_runs(runs_d)}), "
+          f"{t_d / pop_size * 1e3:.1f} ms per member", flush=True)
 
     # (f) the population with shapes sized for a narrower search box.
     prep_f = prepare(exp, bounds=NARROW)
@@ -268,6 +268,7 @@ def main():
         "c_compile_s": compile_c,
         "d_value_and_grad_total_s": t_d,
         "d_per_member_s": t_d / pop_size,
+        "d_runs_s": runs_d,
         "d_compile_s": compile_d,
         "ratio_a_over_b": t_a / t_b,
         "ratio_a_over_c": t_a / (t_c / pop_size),
