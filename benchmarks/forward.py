@@ -70,9 +70,7 @@ from jaxdriver.simulate import (  # noqa: E402
 )
 
 
-# Each timing is the best of REPEAT runs, the baseline's as well as jaxdriver's: the
-# machines are shared, and one run of the same code varies by 20 % and more.
-REPEAT = 3
+REPEAT = 3  # runs per timing, the best taken: one run varies by 20 % and more here
 
 
 def timed(fn, repeat=REPEAT):
@@ -120,22 +118,16 @@ SIGNALS = ("f_t", "f_v", "f_v_dot", "f_w")
 
 
 def baseline(exp):
-    """(a): the scipy reference of every trial, REPEAT times; returns (every run's
-    seconds, {trial: delta})."""
-    runs = []
-    for _ in range(REPEAT):
-        t0 = time.perf_counter()
-        out = {}
-        for name, trial in exp.trials.items():
-            spec = trial.spec
-            signals = {k: getattr(trial, k) for k in SIGNALS}
-            veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r",
-                                                         "I", "G", "U")}
-            out[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
-                                      spec.W_t, spec.W_v, spec.W_w, spec.preview, signals,
-                                      exp.Ts)
-        runs.append(time.perf_counter() - t0)
-    return runs, out
+    """(a): the scipy reference of every trial; returns {trial: delta}."""
+    out = {}
+    for name, trial in exp.trials.items():
+        spec = trial.spec
+        signals = {k: getattr(trial, k) for k in SIGNALS}
+        veh = {k: getattr(spec.vehicle, k) for k in ("m", "l_f", "l_r", "C_f", "C_r", "I",
+                                                     "G", "U")}
+        out[name] = ref.delta_sim(params_for_vehicle(TABLE5, spec.vehicle_name), veh,
+                                  spec.W_t, spec.W_v, spec.W_w, spec.preview, signals, exp.Ts)
+    return out
 
 
 def baseline_in_child(exp):
@@ -157,7 +149,7 @@ def _baseline_child(tmp):
     names = sorted({k.split(":")[0] for k in data.files if ":" in k}, key=lambda n: int(n[1:]))
     trials = {n: TrialData(TRIALS[n], **{k: data[f"{n}:{k}"] for k in SIGNALS})
               for n in names}
-    seconds, out = baseline(Experiment(float(data["Ts"]), trials))
+    _, out, seconds = timed(lambda: baseline(Experiment(float(data["Ts"]), trials)))
     np.savez(Path(tmp) / "out.npz", seconds=seconds, **out)
 
 
