@@ -7,12 +7,16 @@
     jaxdriver bj EXP_DIR --out OUT_DIR
 
 Bad input gives one line naming the file and the problem, exit status 2.
+
+Compiled programs are kept on disk between runs (``compilation_cache_dir``), so a
+command run again on data of the same shape skips most of its compile time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,6 +28,32 @@ from jaxdriver.experiment import TABLE5, TS_DEFAULT, Experiment
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 EXIT_INPUT = 2
+CACHE_ENV = "JAXDRIVER_CACHE_DIR"
+
+
+def compilation_cache_dir(env=os.environ) -> Path | None:
+    """Where the command keeps compiled programs: ``$JAXDRIVER_CACHE_DIR`` (empty: no
+    cache), else ``$XDG_CACHE_HOME/jaxdriver`` or ``~/.cache/jaxdriver``. None as well
+    where the user configures JAX's own cache (``JAX_COMPILATION_CACHE_DIR``), which JAX
+    then applies. Measured (``jaxdriver generate`` then ``simulate`` of A1, A7, A10): 176 s
+    and 135 s the first time, 39 s and 36 s again from the cache (tracing, loading and
+    the run itself)."""
+    if "JAX_COMPILATION_CACHE_DIR" in env:
+        return None
+    if CACHE_ENV in env:
+        return Path(env[CACHE_ENV]).expanduser() if env[CACHE_ENV] else None
+    base = env.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "jaxdriver"
+
+
+def _enable_compilation_cache() -> None:
+    path = compilation_cache_dir()
+    if path is not None:
+        import jax
+
+        # JAX's default keeps programs that took >= 1 s to compile: the few large ones
+        # (~11 MB for three trials). No size cap: JAX's needs the filelock package.
+        jax.config.update("jax_compilation_cache_dir", str(path))
 
 
 def _log(msg: str) -> None:
@@ -183,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    _enable_compilation_cache()
     try:
         args.func(args)
     except (io.InputError, ValueError) as e:

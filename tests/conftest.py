@@ -1,8 +1,14 @@
 """Loaded by pytest before any test module: jaxdriver's thread settings (single-threaded
 OpenBLAS, one JAX device per core) must precede scipy's import to take effect."""
 
+import os
+
 import jax
 import pytest
+
+# The command's on-disk compilation cache (cli.compilation_cache_dir) stays off in the
+# test processes, which call the command in-process; test_cli tries it in a subprocess.
+os.environ.setdefault("JAXDRIVER_CACHE_DIR", "")
 
 import jaxdriver  # noqa: F401
 

@@ -2,6 +2,7 @@
 giving one line naming the file, exit status 2 and nothing written."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxdriver.cli import main
+from jaxdriver.cli import compilation_cache_dir, main
 from jaxdriver.experiment import TABLE5
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
@@ -203,3 +204,24 @@ def test_demo_runs_the_study(tmp_path, capsys):
     assert set(bj) == set(sim) == {"A9", "A13"}
     printed = capsys.readouterr().out
     assert "Box-Jenkins bound" in printed and "A13  model" in printed
+
+
+def test_compilation_cache_location():
+    home = Path.home() / ".cache" / "jaxdriver"
+    assert compilation_cache_dir({}) == home
+    assert compilation_cache_dir({"XDG_CACHE_HOME": "/x"}) == Path("/x/jaxdriver")
+    assert compilation_cache_dir({"JAXDRIVER_CACHE_DIR": "/y", "XDG_CACHE_HOME": "/x"}) == Path("/y")
+    assert compilation_cache_dir({"JAXDRIVER_CACHE_DIR": ""}) is None  # off
+    assert compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/z"}) is None  # JAX's own
+
+
+def test_command_keeps_compiled_programs_on_disk(tmp_path):
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAXDRIVER_CACHE_DIR=str(cache))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    run = subprocess.run([sys.executable, "-m", "jaxdriver.cli", "generate", str(tmp_path / "e"),
+                          "--trials", "A3", "--duration", "1", "--no-noise"],
+                         check=False, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "Error" not in run.stderr, run.stderr  # JAX only warns when the cache fails
+    assert any(f.name.startswith("jit_") for f in cache.iterdir())
