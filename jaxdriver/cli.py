@@ -35,9 +35,7 @@ def compilation_cache_dir(env=os.environ) -> Path | None:
     """Where the command keeps compiled programs: ``$JAXDRIVER_CACHE_DIR`` (empty: no
     cache), else ``$XDG_CACHE_HOME/jaxdriver`` or ``~/.cache/jaxdriver``. None as well
     where the user configures JAX's own cache (``JAX_COMPILATION_CACHE_DIR``), which JAX
-    then applies. Measured (``jaxdriver generate`` then ``simulate`` of A1, A7, A10): 176 s
-    and 135 s the first time, 39 s and 36 s again from the cache (tracing, loading and
-    the run itself)."""
+    then applies (README, Known limitations: what it saves)."""
     if "JAX_COMPILATION_CACHE_DIR" in env:
         return None
     if CACHE_ENV in env:
