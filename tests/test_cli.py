@@ -53,12 +53,20 @@ def test_simulate_round_trip(experiment_dir, params_file, tmp_path, capsys):
 
 
 def test_noise_free_generation_is_reproduced_by_simulate(tmp_path, params_file):
+    """Generated trial by trial, simulated as one group of two vehicles (A10 slow, A3
+    fast: the same structure), each with its own parameters and command response."""
+    params = json.loads(params_file.read_text())
+    params["q_delta"] = {"fast": 0.3, "slow": 0.05}  # the vehicles' own values differ
+    params["w_nm"] = {"fast": 12.0, "slow": 9.0}
+    params_file.write_text(json.dumps(params))
     exp = tmp_path / "clean"
-    assert main(["generate", str(exp), "--trials", "A10", "--duration", "3", "--no-noise"]) == 0
+    assert main(["generate", str(exp), "--trials", "A10,A3", "--duration", "3",
+                 "--no-noise", "--params", str(params_file)]) == 0
     assert main(["simulate", str(exp), "--params", str(params_file), "--out",
                  str(tmp_path / "s")]) == 0
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert summary["trials"]["A10"]["vaf"] > 100 - 1e-9
+    assert summary["trials"]["A3"]["vaf"] > 100 - 1e-9
 
 
 def copy_experiment(src, dst):
@@ -195,15 +203,16 @@ def test_bj_without_measured_steering_is_one_clear_line(preview_experiment, tmp_
 
 
 def test_demo_runs_the_study(tmp_path, capsys):
+    """On A9, whose programs the tests above have compiled: the study's three stages."""
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--trials", "A9,A13"]) == 0
+    assert main(["demo", "--out", str(out), "--trials", "A9"]) == 0
     for sub in ("experiment", "simulation", "boxjenkins"):
-        assert (out / sub / "A13.csv" if sub != "boxjenkins" else out / sub / "A13.json").exists()
+        assert (out / sub / "A9.csv" if sub != "boxjenkins" else out / sub / "A9.json").exists()
     bj = json.loads((out / "boxjenkins" / "summary.json").read_text())["trials"]
     sim = json.loads((out / "simulation" / "summary.json").read_text())["trials"]
-    assert set(bj) == set(sim) == {"A9", "A13"}
+    assert set(bj) == set(sim) == {"A9"}
     printed = capsys.readouterr().out
-    assert "Box-Jenkins bound" in printed and "A13  model" in printed
+    assert "Box-Jenkins bound" in printed and "A9  model" in printed
 
 
 def test_compilation_cache_location():

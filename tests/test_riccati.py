@@ -86,12 +86,18 @@ def live_states(model, sizes):
     return np.sort(np.r_[core_states(sizes), np.asarray(slots, int)])
 
 
+# Jitted: run eagerly, the register switch closes over the model's values and compiles
+# anew for every parameter set.
+gains_jit = jax.jit(lambda p, cond, kind: driver_gains(driver_model(p, cond, kind, TS),
+                                                       p.q_delta, kind.sizes), static_argnums=2)
+
+
 @pytest.mark.parametrize("trial", ["A7", "A1", "A10"])
 @pytest.mark.parametrize("table", ["table5", "other"])
 def test_driver_plant_gains_match_scipy(trial, table):
     p, cond, sig, kind = setup(trial, 100, table=TABLE5 if table == "table5" else OTHER)
     model = jax.tree.map(np.asarray, driver_model(p, cond, kind, TS))
-    gains = driver_gains(driver_model(p, cond, kind, TS), p.q_delta, kind.sizes)
+    gains = gains_jit(p, cond, kind)
     assert bool(gains.ok)
     assert bool(model.visual_first) == (table == "table5")  # both channel orders
     # Kalman filter on the whole state by scipy: drop masked preview points (zero
@@ -158,7 +164,7 @@ def test_short_register_filter_equals_the_whole_register():
     p0, cond, _, kind = setup("A7", 10)
     buckets = register_buckets(kind.sizes)
     assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_prev + 1
-    whole = jax.jit(lambda m: _core_filter(m, kind.sizes, kind.sizes.n_reg))
+    core_filter = jax.jit(_core_filter, static_argnums=(1, 2))  # one compile a length
     checked = 0
     for nb in buckets[:-1]:
         for T_p in ((nb - 3 + 0.4) * TS, (nb - 5) * TS):
@@ -166,8 +172,8 @@ def test_short_register_filter_equals_the_whole_register():
                 continue
             model = driver_model(p0.replace(T_p=T_p), cond, kind, TS)
             assert int(model.n_p) + 3 <= nb
-            short, ok_s = jax.jit(lambda m, nb=nb: _core_filter(m, kind.sizes, nb))(model)
-            ref, ok_w = whole(model)
+            short, ok_s = core_filter(model, kind.sizes, nb)
+            ref, ok_w = core_filter(model, kind.sizes, kind.sizes.n_reg)
             assert bool(ok_s) and bool(ok_w)
             assert rel(short, ref) < 1e-11, (nb, T_p)
             checked += 1

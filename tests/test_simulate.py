@@ -146,7 +146,10 @@ def test_gradient_matches_finite_differences(off_grid):
     grad = grad_fn(p)
     for name in PARAM_NAMES:
         x = float(getattr(p, name))
-        h = 1e-6 * max(abs(x), 0.01)
+        # A relative step of 1e-5 balances truncation against rounding: at 1e-6 the
+        # prediction's rounding moved central differences by up to 2e-5 (w_nm off the
+        # grid, measured); at 1e-5 they came within 3e-7 of a fourth-order estimate.
+        h = 1e-5 * max(abs(x), 0.01)
 
         def at(d):
             return float(loss(p.replace(**{name: x + d})))
@@ -162,7 +165,7 @@ def test_gradient_matches_finite_differences(off_grid):
 
 
 def test_vmap_equals_loop():
-    _, cond, sig, kind = setup("A1", 400)
+    _, cond, sig, kind = setup("A1", 300)  # the length of the population test below
     pop = random_params(100, seed=1)
     batched = jax.jit(jax.vmap(lambda m: predict_jit(m, cond, sig, kind, TS)))(pop)
     for i in range(100):
@@ -191,7 +194,8 @@ def test_population_split_over_devices_equals_the_loop(batch_size):
 
 
 def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
-    p0, cond, sig, kind = setup("A7", GRAD_N)
+    p0, _, grad_fn = gradient_case()  # A14: the gradient test's loss and program
+    _, cond, sig, kind = setup("A14", GRAD_N)
     pop = jax.tree.map(lambda x: jnp.stack([x] * 5), p0)
     # q_delta = 0: no steering cost, the LQR has no solution; NaN: a broken member;
     # tau_vi = 0.6 s: physical, but longer than the delay lines sized from the bounds.
@@ -204,10 +208,9 @@ def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
     good = predict_jit(p0, cond, sig, kind, TS).delta
     assert rel(out.delta[0], good) < 1e-12
     assert rel(out.delta[2], good) < 1e-12
-    g = jax.grad(lambda q: jnp.sum(batch(q, cond, sig, kind, TS).delta ** 2))(pop)
+    g = jax.vmap(grad_fn)(pop)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
-    g_good = jax.grad(lambda q: jnp.sum(predict_jit(q, cond, sig, kind, TS).delta ** 2))(p0)
-    for x, x0 in zip(g, g_good):
+    for x, x0 in zip(g, grad_fn(p0)):
         assert abs(float(x[2]) - float(x0)) <= 1e-8 * abs(float(x0)) + 1e-300
         assert float(x[1]) == float(x[3]) == float(x[4]) == 0.0
 
