@@ -8,9 +8,9 @@ import os
 # prediction: 22 s against 48 s to compile, 0.2 s against 0.1 s to run; a gradient
 # 79 s against 158 s). The HLO passes are the same and the results agree to rounding.
 # An optimisation level of the caller's own XLA_FLAGS takes precedence.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=0").strip()
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
 
 import jax
 import pytest
