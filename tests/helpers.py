@@ -41,6 +41,11 @@ predict_jit = jax.jit(predict, static_argnums=(3, 4))
 noise_rms_jit = jax.jit(noise_rms, static_argnums=(2, 3))
 
 
+def rel(a, b):
+    """Largest difference relative to the largest entry of the reference ``b``."""
+    return np.abs(np.asarray(a) - b).max() / np.abs(b).max()
+
+
 def resolved(table, trial):
     return params_for_vehicle(table, TRIALS[trial].vehicle_name)
 

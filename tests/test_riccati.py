@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from helpers import OTHER, TS, random_params, setup
+from helpers import OTHER, TS, random_params, rel, setup
 
 from jaxdriver import riccati
 from jaxdriver.experiment import TABLE5
@@ -37,10 +37,6 @@ def random_system(seed, n=7, m=2, p=3):
     Q = C.T @ C + 1e-3 * np.eye(n)
     R = np.diag(rng.uniform(0.5, 2.0, m))
     return A, B, C, Q, R
-
-
-def rel(a, b):
-    return np.abs(np.asarray(a) - b).max() / np.abs(b).max()
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -329,7 +325,8 @@ def test_low_rank_finish_equals_the_dense_doubling():
     register length that has them: the factor fits and is used, the residual is at
     rounding, the solution is dense doubling's, and data perturbed at rounding level
     move it no more than they move dense doubling's (< 1e-10, as above). With too small
-    a rank the factor does not fit and the dense steps go on: the same solution."""
+    a rank the factor does not fit and the dense steps go on: the same solution (on the
+    whole register)."""
     _, cond, _, kind = setup("A7", 10)
     pop = random_params(8, seed=3)
     rng = np.random.default_rng(0)
@@ -345,9 +342,11 @@ def test_low_rank_finish_equals_the_dense_doubling():
             driver_model(p, cond, kind, TS), kind.sizes, nb))(pop)
         X, used = low(A, G, L)
         X_dense, used_dense = dense(A, G, L)
-        X_small, used_small = too_small(A, G, L)
-        assert np.all(used) and not np.any(used_dense) and not np.any(used_small)
-        assert rel(X_small, np.asarray(X_dense)) < 1e-14
+        assert np.all(used) and not np.any(used_dense)
+        if nb == lengths[-1]:  # the fallback once (a compile a length)
+            X_small, used_small = too_small(A, G, L)
+            assert not np.any(used_small)
+            assert rel(X_small, np.asarray(X_dense)) < 1e-14
         Xp, _ = low(perturb(A, rng), perturb(G, rng, True), perturb(L, rng))
         H = L @ jnp.swapaxes(L, 1, 2)
         for i in range(len(X)):
