@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdriver.forcing import TARGET_FILTER
-from jaxdriver.linalg import solve
 from jaxdriver.plant import (
     CONTROLLED_STATES,
     FILTER_STATES,
@@ -91,7 +90,7 @@ def preview_lqr_gain(model: DriverModel, q_delta, sizes: Sizes):
     known = X @ A_cf + from_reg
     rhs = Acl.T @ known + jnp.outer(C_c, C_f)
     op = jnp.eye(c.size * f.size) - jnp.kron(Acl.T, F.T)
-    X_f = solve(op, rhs.reshape(-1)).reshape(c.size, f.size)
+    X_f = jnp.linalg.solve(op, rhs.reshape(-1)).reshape(c.size, f.size)
     # K_e = S^-1 B' (X A_ce + X_ce A_e), A_e = [[F, 0], [R_in, shift]].
     K_f = B @ (known + X_f @ F) / S
     K = jnp.zeros(n).at[c].set(K_c).at[f].set(K_f)
@@ -156,7 +155,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
             # (a symmetric factor would need sqrt(w), and lose the slope at w = 0).
             HX = times(X)
             S = jnp.eye(rows.size) + w[:, None] * times(HX.T).T
-            X = X - HX.T @ solve(S, w[:, None] * HX)
+            X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
             return 0.5 * (X + X.T)
 
         return update
@@ -241,7 +240,7 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     A, G, L = core_dare_inputs(model, sizes, nb)
     n_keep = A.shape[0]
     sol = solve_dare_factored(A, G, L)
-    Pi = solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
+    Pi = jnp.linalg.solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
     Pi = 0.5 * (Pi + Pi.T)
     if nb == nr:
         return Pi, sol.ok

@@ -47,8 +47,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdriver.linalg import inv, solve
-
 SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
 # Stop when one step changes X by less than this (relative). Convergence is quadratic
 # by then, so the error left is about the square of the last change: 1e-10 leaves
@@ -78,7 +76,7 @@ class RiccatiSolution(NamedTuple):
 def riccati_map(X, A, G, H):
     """One application of the Riccati operator ``A' X (I + G X)^-1 A + H``."""
     n = X.shape[0]
-    return A.T @ X @ solve(jnp.eye(n) + G @ X, A) + H
+    return A.T @ X @ jnp.linalg.solve(jnp.eye(n) + G @ X, A) + H
 
 
 def _sda_factored_step(A, G, L):
@@ -106,7 +104,7 @@ def _dense_step(state):
     # triangular solves run at about half its matrix-product speed, so this step is
     # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
     # residuals and the scipy comparisons keep the same digits.)
-    Winv = inv(jnp.eye(n) + Gk @ Hk)
+    Winv = jnp.linalg.inv(jnp.eye(n) + Gk @ Hk)
     WA, WG = Winv @ Ak, Winv @ Gk
     A1 = Ak @ WA
     G1 = Gk + Ak @ WG @ Ak.T
@@ -152,7 +150,7 @@ def _low_rank_finish(state, rank: int):
 
     def step(s):
         k, C, Gk, Hk, _ = s
-        X = solve(jnp.eye(n) + Gk @ Hk, jnp.concatenate([U, Gk @ V], axis=1))
+        X = jnp.linalg.solve(jnp.eye(n) + Gk @ Hk, jnp.concatenate([U, Gk @ V], axis=1))
         X1, X2 = X[:, :rank], X[:, rank:]  # W^-1 U, W^-1 G V
         dG = C @ (V.T @ X2) @ C.T
         dH = C.T @ (U.T @ (Hk @ X1)) @ C
@@ -224,7 +222,7 @@ def _solve_fwd(A, G, H):
 def closed_loop(X, A, G):
     """``Ac = (I + G X)^-1 A``: the derivative of the Riccati map at X is ``Ac' dX Ac``."""
     n = X.shape[0]
-    return solve(jnp.eye(n) + G @ X, A)
+    return jnp.linalg.solve(jnp.eye(n) + G @ X, A)
 
 
 def solve_stein(Ac, Q, rtol: float | None = None):
@@ -318,9 +316,9 @@ def solve_dare_factored(A, G, L) -> RiccatiSolution:
 
 def lqr_gain(Phi, B, Q, R) -> tuple[jnp.ndarray, jnp.ndarray]:
     """LQR gain ``K = (R + B'XB)^-1 B'XA`` of ``min sum x'Qx + u'Ru``, ``u = -K x``."""
-    sol = solve_dare(Phi, B @ solve(R, B.T), Q)
+    sol = solve_dare(Phi, B @ jnp.linalg.solve(R, B.T), Q)
     X = sol.X
-    K = solve(R + B.T @ X @ B, B.T @ X @ Phi)
+    K = jnp.linalg.solve(R + B.T @ X @ B, B.T @ X @ Phi)
     return K, sol.ok
 
 
@@ -345,4 +343,4 @@ def current_gain(P, C, precision, c_times=None):
     times = (lambda X: C @ X) if c_times is None else c_times
     CP = times(P)
     S = times(CP.T).T
-    return (precision[:, None] * solve(jnp.eye(m) + S * precision, CP)).T
+    return (precision[:, None] * jnp.linalg.solve(jnp.eye(m) + S * precision, CP)).T
