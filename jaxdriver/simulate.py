@@ -17,6 +17,15 @@ products. The preview points are shifted copies of one target signal, so their
 Markov sequences are summed into one look-ahead filter before convolving; the first
 ``N_p`` samples, where part of the preview window lies before the driver's first
 measurement, are corrected exactly by an equivalent initial estimator state.
+
+Measured and not taken: dividing on the transform's grid instead of the power series
+(``c = IDFT(DFT(e) / DFT(1 - l))``, about five fewer long transforms a trial). The cyclic
+quotient equals the causal one only where the sequences decay within the transform,
+and ``l`` does not: the heading and the lateral position integrate the command (a
+double pole at ``z = 1`` in the world's responses), so ``l`` truncated at N is far from
+its whole series. The last samples of the cyclic quotient came out O(1) relative to
+its peak (A1, A7, A10, A14; two parameter sets; N = 1,500 and 12,000), and at
+N = 1,500 the prediction was off the dense reference by 100 %.
 """
 
 from __future__ import annotations
