@@ -1,7 +1,9 @@
 """Off-grid continuity, gradients against finite differences, and infeasible members
-in a batch, on a preview trial (A14): one kind and length, so that the tests share the
-compiled prediction and gradient. Apart from test_simulate.py so that the two halves
-run on the two test workers side by side."""
+in a batch, on a preview trial (A14): one kind and length, so that the tests share two
+compiled programs, the prediction and one vmapped prediction-and-gradient whose batch
+holds both the gradient test's members and the infeasible ones (a separate unbatched
+gradient cost ~190 s more of the test command on a slow machine). Apart from
+test_simulate.py so that the two halves run on the two test workers side by side."""
 
 import functools
 
@@ -33,27 +35,45 @@ def test_continuous_across_grid_points(name):
 
 
 GRID = ("tau_vi", "tau_ve", "T_t", "T_p")
+OFF_GRID = dict(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
 
 
 @functools.lru_cache(maxsize=None)
-def gradient_case():
-    """A14, Table 5, and a weighted sum of its prediction with the jitted gradient:
-    one compile for the on- and off-grid cases."""
+def batch_case():
+    """A14 at Table 5 on and off the grid, and infeasible members, through one vmapped
+    program (the prediction and the gradient of a weighted sum of it), so that the
+    gradient and the infeasible-member tests share its compile. Members: on the grid,
+    off it, q_delta = NaN (a broken member), on the grid again, q_delta = 0 (no
+    steering cost: the LQR has no solution), tau_vi = 0.6 s (physical, but longer than
+    the delay lines sized from the bounds)."""
     p, cond, sig, kind = setup("A14", GRAD_N)
     weights = jnp.asarray(np.random.default_rng(0).normal(size=GRAD_N))
 
     def loss(q):
-        return jnp.sum(weights * predict_jit(q, cond, sig, kind, TS).delta)
+        pred = predict_jit(q, cond, sig, kind, TS)
+        return jnp.sum(weights * pred.delta), pred
 
-    return p, loss, jax.jit(jax.grad(loss))
+    members = [p, p.replace(**OFF_GRID), p.replace(q_delta=np.nan), p,
+               p.replace(q_delta=0.0), p.replace(tau_vi=0.6)]
+    pop = jax.tree.map(lambda *x: jnp.stack(x), *members)
+    (values, preds), grads = jax.jit(jax.vmap(jax.value_and_grad(loss, has_aux=True)))(pop)
+
+    def scalar_loss(q):  # unbatched, the continuity tests' program
+        return float(loss(q)[0])
+
+    return members, scalar_loss, values, preds, grads
+
+
+def member(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
 
 
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_gradient_matches_finite_differences(off_grid):
-    p, loss, grad_fn = gradient_case()
-    if off_grid:
-        p = p.replace(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
-    grad = grad_fn(p)
+    members, loss, values, _, grads = batch_case()
+    i = int(off_grid)
+    p, grad = members[i], member(grads, i)
+    assert abs(float(values[i]) - loss(p)) <= 1e-12 * abs(loss(p))
     for name in PARAM_NAMES:
         x = float(getattr(p, name))
         # A relative step of 1e-5 balances truncation against rounding: at 1e-6 the
@@ -62,7 +82,7 @@ def test_gradient_matches_finite_differences(off_grid):
         h = 1e-5 * max(abs(x), 0.01)
 
         def at(d):
-            return float(loss(p.replace(**{name: x + d})))
+            return loss(p.replace(**{name: x + d}))
 
         if off_grid or name not in GRID:
             fd = (at(h) - at(-h)) / (2 * h)
@@ -74,25 +94,17 @@ def test_gradient_matches_finite_differences(off_grid):
         assert abs(g - fd) <= 1e-5 * abs(fd) + 1e-9, (name, g, fd)
 
 
-
-
 def test_infeasible_members_are_flagged_and_do_not_poison_the_batch():
-    p0, _, grad_fn = gradient_case()  # A14: the gradient test's loss and program
+    members, _, _, preds, grads = batch_case()
     _, cond, sig, kind = setup("A14", GRAD_N)
-    pop = jax.tree.map(lambda x: jnp.stack([x] * 5), p0)
-    # q_delta = 0: no steering cost, the LQR has no solution; NaN: a broken member;
-    # tau_vi = 0.6 s: physical, but longer than the delay lines sized from the bounds.
-    pop = pop._replace(q_delta=pop.q_delta.at[1].set(jnp.nan).at[3].set(0.0),
-                       tau_vi=pop.tau_vi.at[4].set(0.6))
-    batch = jax.vmap(predict_jit, in_axes=(0, None, None, None, None))
-    out = batch(pop, cond, sig, kind, TS)
-    assert list(np.asarray(out.ok)) == [True, False, True, False, False]
-    assert np.all(np.isfinite(np.asarray(out.delta)))
-    good = predict_jit(p0, cond, sig, kind, TS).delta
-    assert rel(out.delta[0], good) < 1e-12
-    assert rel(out.delta[2], good) < 1e-12
-    g = jax.vmap(grad_fn)(pop)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
-    for x, x0 in zip(g, grad_fn(p0)):
-        assert abs(float(x[2]) - float(x0)) <= 1e-8 * abs(float(x0)) + 1e-300
-        assert float(x[1]) == float(x[3]) == float(x[4]) == 0.0
+    assert list(np.asarray(preds.ok)) == [True, True, False, True, False, False]
+    assert np.all(np.isfinite(np.asarray(preds.delta)))
+    good = predict_jit(members[0], cond, sig, kind, TS).delta
+    assert rel(preds.delta[0], good) < 1e-12
+    assert rel(preds.delta[3], good) < 1e-12
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in grads)
+    # Members 0 and 1, beside the bad ones in the batch, match finite differences of the
+    # unbatched loss (test_gradient_matches_finite_differences); the bad ones' are zero.
+    for x in grads:
+        assert float(x[3]) == float(x[0])
+        assert float(x[2]) == float(x[4]) == float(x[5]) == 0.0
