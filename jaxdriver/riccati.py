@@ -36,6 +36,11 @@ stable but gained little. Measured on the preview core and not taken: the low-ra
 with ``W_k^-1`` by Woodbury from the first one's LU (``O(r^3)`` a step), 12.7 -> 10.0 ms,
 but rounding-level perturbations then moved the solution up to ~6e-11 instead of ~3e-12
 (dense doubling: ~4e-13).
+Measured and not taken: solves without ``jnp.linalg.solve``'s per-row pivot loop (the
+permutation from LAPACK's pivots by pointer jumping, commit 0ecc223) in the doubling, the
+filter and the gains: a population of 20 over the 14 trials, per member, median of five
+runs 442 -> 424 ms (4 %; two processes each, alternated, slow machine), for 8-21 % more
+compile at the tests' optimisation level.
 """
 
 from __future__ import annotations
