@@ -35,10 +35,10 @@ def test_continuous_across_grid_points(name):
 
 
 GRID = ("tau_vi", "tau_ve", "T_t", "T_p")
-OFF_GRID = dict(tau_vi=0.1637, tau_ve=0.1862, T_t=-0.5531, T_p=0.8476)
+OFF_GRID = {"tau_vi": 0.1637, "tau_ve": 0.1862, "T_t": -0.5531, "T_p": 0.8476}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def batch_case():
     """A14 at Table 5 on and off the grid, and infeasible members, through one vmapped
     program (the prediction and the gradient of a weighted sum of it), so that the
@@ -81,7 +81,7 @@ def test_gradient_matches_finite_differences(off_grid):
         # grid, measured); at 1e-5 they came within 3e-7 of a fourth-order estimate.
         h = 1e-5 * max(abs(x), 0.01)
 
-        def at(d):
+        def at(d, name=name, x=x):
             return loss(p.replace(**{name: x + d}))
 
         if off_grid or name not in GRID:
