@@ -64,16 +64,13 @@ def batch_case():
     return members, scalar_loss, values, preds, grads
 
 
-def member(tree, i):
-    return jax.tree.map(lambda x: x[i], tree)
-
-
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_gradient_matches_finite_differences(off_grid):
     members, loss, values, _, grads = batch_case()
     i = int(off_grid)
-    p, grad = members[i], member(grads, i)
-    assert abs(float(values[i]) - loss(p)) <= 1e-12 * abs(loss(p))
+    p, grad = members[i], jax.tree.map(lambda x: x[i], grads)
+    value = loss(p)
+    assert abs(float(values[i]) - value) <= 1e-12 * abs(value)
     for name in PARAM_NAMES:
         x = float(getattr(p, name))
         # A relative step of 1e-5 balances truncation against rounding: at 1e-6 the
