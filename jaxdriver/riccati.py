@@ -17,14 +17,15 @@ poison a vmapped batch.
 The driver's filter (lqg.filter_covariance) solves its DARE on the core state only
 (on a preview trial the plant and the measured part of the register, at most 154 states
 instead of 216), the lag line coming from Riccati steps. Its first doubling steps run
-on the factor of the low-rank process noise (``solve_dare_factored``), its last ones
-with the doubled matrix ``A_k`` in low rank once the horizon has flushed the shift lines
-(``_low_rank_finish``): ``G`` and ``H`` stay dense and exact, only ``A_k = U V'`` is
-factored, and only where the factor reproduces it to rounding (else the dense steps go
-on). On the preview core (n = 123, one core) that took the DARE from ~22 to ~15 ms (to
-~13 ms with the switch once the horizon has passed the lines once, and a second try one
-step later), and rounding-level perturbations of the data move the solution as little
-as before.
+on the factor of the low-rank process noise (``solve_dare_factored``); once the
+horizon has flushed the shift lines, the doubled matrix ``A_k = U V'`` has low rank and
+the rest is an exact ``r x r`` DARE (``_low_rank_finish``), tried only where the factor
+reproduces ``A_k`` to rounding (else the dense steps go on). On the preview core
+(n = 123, one core, Table 5, a slow day) the step-by-step low-rank doubling that came
+before took the DARE from ~22 to ~15 ms (a normal day); the reduction to the small DARE
+from 62 to 32 ms, and with the factor's scale in ``U`` rounding-level perturbations of
+the data move the solution less than they moved the step-by-step one's (up to 7e-12
+against 3e-11, relative, on the search-box sample of the tests; dense doubling 2e-12).
 Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
 the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
 float32 doubling, 6e-6 relative error before any refinement; and finishing on a small
@@ -63,9 +64,9 @@ RESIDUAL_RTOL = 1e-8
 # rounding. Below MIN_LOW_RANK columns the factor does not fit the driver's filter
 # (~25 modes left), so smaller systems double densely throughout. On 48 parameter
 # sets across the search box, every register length: rank 40 fits at the first try
-# for 92-100 % of them, and at the second (one dense step later) for all. Rank 32 was
-# ~5 % faster on the preview filter, but moved its solution by up to 1e-11 (relative)
-# where 40 moves it by ~1e-12.
+# for 92-100 % of them, and at the second (one dense step later) for all. (With the
+# step-by-step low-rank doubling, rank 32 was ~5 % faster on the preview filter, but
+# moved its solution by up to 1e-11, relative, where 40 moved it by ~1e-12.)
 LOW_RANK = 40
 MIN_LOW_RANK = 25
 LOW_RANK_RTOL = 1e-13
@@ -128,22 +129,36 @@ def _not_done(state):
     return (k < SDA_MAX_ITERS) & (delta > SDA_RTOL)
 
 
-def _low_rank_finish(state, rank: int):
-    """The remaining doubling steps with ``A_k = U C V'`` of rank ``rank`` (``U, V``
-    fixed, ``C`` r x r): ``A_(k+1) = A_k W^-1 A_k`` keeps both factors, and the updates
-    of ``G`` and ``H`` are rank ``r``, so a step costs one LU and ``O(n^2 r)`` instead of
-    nine ``n x n`` products. Once the doubled horizon exceeds the delay lines, ``A_k``
-    has lost their rank (on the driver's preview filter ~25 of ~120 at 1e-14). The
-    factor is a range finder's; where ``U V'`` does not reproduce ``A_k`` to rounding,
-    one more dense step runs and the factor is tried again (the horizon has then passed
-    the lines twice over), and if it still does not fit, the dense steps go on."""
-    n = state[1].shape[0]
-    omega = jnp.asarray(np.random.default_rng(0).standard_normal((n, rank)))
+def _low_rank_factor(A, rank: int):
+    """``A ~ U V'`` with ``rank`` columns, ``V`` orthonormal and the scale in ``U`` (a
+    range finder's), and whether it reproduces ``A`` to rounding (``LOW_RANK_RTOL``)."""
+    omega = jnp.asarray(np.random.default_rng(0).standard_normal((A.shape[0], rank)))
+    Q, _ = jnp.linalg.qr(A @ omega)  # A ~ Q (A' Q)'
+    V, S, Yt = jnp.linalg.svd(A.T @ Q, full_matrices=False)
+    U = (Q @ Yt.T) * S
+    return U, V, _change(A - U @ V.T, A) <= LOW_RANK_RTOL
 
-    def factor(A):
-        U, _ = jnp.linalg.qr(A @ omega)
-        V = A.T @ U  # A ~ U V'
-        return U, V, _change(A - U @ V.T, A) <= LOW_RANK_RTOL
+
+def _low_rank_finish(state, rank: int):
+    """The rest of the doubling once ``A_k = U V'`` has rank ``rank``: from there it
+    solves the DARE with data ``(A_k, G_k, H_k)``, whose solution is ``X = H_k + V Sigma
+    V'`` with ``Sigma`` the solution of an ``r x r`` DARE (push-through identities on
+    ``X (I + G_k X)^-1``, ``W = I + G_k H_k``):
+
+        Sigma = beta' Sigma (I + c Sigma)^-1 beta + alpha,
+        beta = V' W^-1 U,  c = V' W^-1 G_k V,  alpha = U' H_k W^-1 U,
+
+    solved by dense doubling at ``r x r``. So the last steps cost one ``n x n`` solve in
+    all instead of one each. Once the doubled horizon exceeds the delay lines, ``A_k``
+    has lost their rank (on the driver's preview filter ~25 of ~120 at 1e-14). The
+    factor is a range finder's, with ``V`` orthonormal and the scale in ``U``: with the
+    scale in ``V`` instead, rounding-level perturbations of the driver's filter moved
+    ``X`` up to ~8e-11 (relative), with it in ``U`` ~7e-12 (dense doubling ~2e-12).
+    Where ``U V'`` does not reproduce ``A_k`` to rounding, one more dense step runs and
+    the factor is tried again (the horizon has then passed the lines twice over), and
+    if it still does not fit, the dense steps go on."""
+    n = state[1].shape[0]
+    factor = lambda A: _low_rank_factor(A, rank)
 
     def dense_then_factor(s):
         state = _dense_step(s[0])
@@ -153,19 +168,15 @@ def _low_rank_finish(state, rank: int):
     state, U, V, fits = jax.lax.cond(~first[3] & _not_done(state), dense_then_factor,
                                      lambda s: s, first)
 
-    def step(s):
-        k, C, Gk, Hk, _ = s
+    def low_rank(s):
+        k, _, Gk, Hk, delta = s
         X = jnp.linalg.solve(jnp.eye(n) + Gk @ Hk, jnp.concatenate([U, Gk @ V], axis=1))
         X1, X2 = X[:, :rank], X[:, rank:]  # W^-1 U, W^-1 G V
-        dG = C @ (V.T @ X2) @ C.T
-        dH = C.T @ (U.T @ (Hk @ X1)) @ C
-        dH = V @ (0.5 * (dH + dH.T)) @ V.T
-        H1 = Hk + dH
-        return k + 1, C @ (V.T @ X1) @ C, Gk + U @ (0.5 * (dG + dG.T)) @ U.T, H1, _change(dH, H1)
-
-    def low_rank(s):
-        k, _, G, H, delta = s
-        return jax.lax.while_loop(_not_done, step, (k, jnp.eye(rank), G, H, delta))[3]
+        c = V.T @ X2
+        alpha = U.T @ (Hk @ X1)
+        small = (k, V.T @ X1, 0.5 * (c + c.T), 0.5 * (alpha + alpha.T), delta)
+        Sigma = jax.lax.while_loop(_not_done, _dense_step, small)[3]
+        return Hk + V @ Sigma @ V.T
 
     def dense(s):
         return jax.lax.while_loop(_not_done, _dense_step, s)[3]
@@ -235,8 +246,10 @@ def solve_stein(Ac, Q, rtol: float | None = None):
 
     With ``rtol`` the doubling stops once a step adds less than ``rtol`` (relative):
     the increments shrink like ``rho^(2^k)``, so what is left is far below rounding.
-    That is a ``while_loop``, not reverse-differentiable; without ``rtol`` a fixed
-    ``SMITH_ITERS`` steps run, differentiable by ``grad``.
+    That is a ``while_loop``, not reverse-differentiable, and it finishes like the
+    DARE's doubling where ``Ac^(2^k)`` has lost the shift lines' rank (an ``r x r``
+    equation; on the preview filter's adjoint 19 -> 11 ms, one core); without ``rtol``
+    a fixed ``SMITH_ITERS`` steps run, differentiable by ``grad``.
     """
     if rtol is None:
         def body(_, state):
@@ -257,8 +270,26 @@ def solve_stein(Ac, Q, rtol: float | None = None):
         change = jnp.linalg.norm(step) / jnp.maximum(jnp.linalg.norm(L), 1e-300)
         return k + 1, Ak @ Ak, L, change
 
-    _, _, L, _ = jax.lax.while_loop(cond, body, (0, Ac, Q, jnp.asarray(jnp.inf, Q.dtype)))
-    return L
+    n = Ac.shape[0]
+    rank = min(LOW_RANK, n // 3)
+    state = (0, Ac, Q, jnp.asarray(jnp.inf, Q.dtype))
+    if rank < MIN_LOW_RANK:
+        return jax.lax.while_loop(cond, body, state)[2]
+    # Once 2^k has passed the shift lines, Ac^(2^k) = U V' has low rank, and L = L_k +
+    # U Sigma U' with Sigma = V' L V the solution of the r x r equation
+    # Sigma = (V'U) Sigma (V'U)' + V' L_k V (from L = L_k + Ac^(2^k) L Ac^(2^k)').
+    k_switch = math.ceil(math.log2(n))
+    state = jax.lax.while_loop(lambda s: (s[0] < k_switch) & cond(s), body, state)
+    U, V, fits = _low_rank_factor(state[1], rank)
+
+    def low_rank(s):
+        k, _, L, change = s
+        C = V.T @ U
+        Sigma = jax.lax.while_loop(cond, body, (k, C, V.T @ L @ V, change))[2]
+        return L + U @ (0.5 * (Sigma + Sigma.T)) @ U.T
+
+    return jax.lax.cond(fits & cond(state), low_rank,
+                        lambda s: jax.lax.while_loop(cond, body, s)[2], state)
 
 
 def _solve_bwd(res, cot):

@@ -324,7 +324,8 @@ def test_low_rank_finish_equals_the_dense_doubling():
     driver's preview filter, for parameter sets across the search box and every
     register length that has them: the factor fits and is used, the residual is at
     rounding, the solution is dense doubling's, and data perturbed at rounding level
-    move it no more than they move dense doubling's (< 1e-10, as above). With too small
+    move it by < 2e-11 (dense doubling: up to ~3e-12; the small DARE with the factor's
+    scale in V instead of U: up to 8e-11, so the bound is tighter than above). With too small
     a rank the factor does not fit and the dense steps go on: the same solution (on the
     whole register)."""
     _, cond, _, kind = setup("A7", 10)
@@ -353,5 +354,37 @@ def test_low_rank_finish_equals_the_dense_doubling():
             scale = np.linalg.norm(X_dense[i])
             res = np.asarray(riccati_map(X[i], A[i], G[i], H[i]) - X[i])
             assert np.linalg.norm(res) < 1e-12 * scale
-            assert np.linalg.norm(np.asarray(X[i] - X_dense[i])) < 1e-10 * scale
-            assert np.linalg.norm(np.asarray(Xp[i] - X[i])) < 1e-10 * scale
+            assert np.linalg.norm(np.asarray(X[i] - X_dense[i])) < 2e-11 * scale
+            assert np.linalg.norm(np.asarray(Xp[i] - X[i])) < 2e-11 * scale
+
+
+def test_adjoint_stein_low_rank_finish_equals_smith_doubling():
+    """The adjoint's Stein equation ``L = Ac L Ac' + Q`` (``solve_stein`` with ``rtol``)
+    on the preview filter's closed loop (rho ~ 0.99988), for parameter sets across the
+    search box: the doubled ``Ac^(2^k)`` fits its low-rank factor, so the r x r finish
+    runs, and the solution is dense Smith doubling's (numpy, 60 steps) with a residual
+    at rounding. (scipy's solve_discrete_lyapunov is the less accurate here: residuals
+    up to 1e-12, 3e-9 off both.)"""
+    _, cond, _, kind = setup("A7", 10)
+    pop = random_params(3, seed=5)
+    nb = register_buckets(kind.sizes)[-1]
+    k_switch = int(np.ceil(np.log2(nb + 30)))
+    Q = np.random.default_rng(2).normal(size=(nb + 30, nb + 30))
+    Q = Q + Q.T
+
+    @jax.jit
+    def run(p):
+        A, G, L = core_dare_inputs(driver_model(p, cond, kind, TS), kind.sizes, nb)
+        Ac = riccati.closed_loop(solve_dare_factored(A, G, L).X, A, G)
+        Ak = jnp.linalg.matrix_power(Ac, 2**k_switch)
+        fits = riccati._low_rank_factor(Ak, min(riccati.LOW_RANK, Ac.shape[0] // 3))[2]
+        return Ac, riccati.solve_stein(Ac, jnp.asarray(Q), rtol=riccati.SMITH_RTOL), fits
+
+    for i in range(3):
+        Ac, Lam, fits = map(np.asarray, run(jax.tree.map(lambda x: x[i], pop)))
+        assert bool(fits)
+        Ak, ref = Ac, Q.copy()
+        for _ in range(60):
+            ref, Ak = ref + Ak @ ref @ Ak.T, Ak @ Ak
+        assert rel(Lam, ref) < 1e-10
+        assert np.linalg.norm(Ac @ Lam @ Ac.T + Q - Lam) < 2e-12 * np.linalg.norm(Lam)
