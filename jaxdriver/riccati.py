@@ -129,6 +129,13 @@ def _not_done(state):
     return (k < SDA_MAX_ITERS) & (delta > SDA_RTOL)
 
 
+def _finish_rank(n: int) -> int | None:
+    """Columns of the low-rank factor for an ``n x n`` doubling, or None where the
+    factor would not fit (fewer than ``MIN_LOW_RANK``): then it doubles densely."""
+    rank = min(LOW_RANK, n // 3)
+    return rank if rank >= MIN_LOW_RANK else None
+
+
 def _low_rank_factor(A, rank: int):
     """``A ~ U V'`` with ``rank`` columns, ``V`` orthonormal and the scale in ``U`` (a
     range finder's), and whether it reproduces ``A`` to rounding (``LOW_RANK_RTOL``)."""
@@ -196,8 +203,8 @@ def _sda(A, G, H, L=None, rank: int | None = None):
             k0 += 1
         H = L @ L.T
     if rank is None:
-        rank = min(LOW_RANK, n // 3)
-        low_rank = rank >= MIN_LOW_RANK
+        rank = _finish_rank(n)
+        low_rank = rank is not None
     else:
         low_rank = rank <= n // 3
     # Dense until the doubled horizon 2^k has passed the shift lines (shorter than n)
@@ -271,9 +278,9 @@ def solve_stein(Ac, Q, rtol: float | None = None):
         return k + 1, Ak @ Ak, L, change
 
     n = Ac.shape[0]
-    rank = min(LOW_RANK, n // 3)
+    rank = _finish_rank(n)
     state = (0, Ac, Q, jnp.asarray(jnp.inf, Q.dtype))
-    if rank < MIN_LOW_RANK:
+    if rank is None:
         return jax.lax.while_loop(cond, body, state)[2]
     # Once 2^k has passed the shift lines, Ac^(2^k) = U V' has low rank, and L = L_k +
     # U Sigma U' with Sigma = V' L V the solution of the r x r equation

@@ -377,7 +377,7 @@ def test_adjoint_stein_low_rank_finish_equals_smith_doubling():
         A, G, L = core_dare_inputs(driver_model(p, cond, kind, TS), kind.sizes, nb)
         Ac = riccati.closed_loop(solve_dare_factored(A, G, L).X, A, G)
         Ak = jnp.linalg.matrix_power(Ac, 2**k_switch)
-        fits = riccati._low_rank_factor(Ak, min(riccati.LOW_RANK, Ac.shape[0] // 3))[2]
+        fits = riccati._low_rank_factor(Ak, riccati._finish_rank(Ac.shape[0]))[2]
         return Ac, riccati.solve_stein(Ac, jnp.asarray(Q), rtol=riccati.SMITH_RTOL), fits
 
     for i in range(3):
