@@ -108,28 +108,36 @@ def trial_signals(cond: Conditions, kind: TrialKind, f_t, f_v, f_v_dot, f_w, Ts:
 # Sequence tools.
 
 
-def _rows_and_power(C, A, b: int):
-    """``(C A^i for i < b, A^b)`` by doubling, ``b`` a power of two."""
+def _doubling(C, A, b: int):
+    """``(C A^i for i < b, [A^(2^j) for 2^j <= b])`` by doubling, ``b`` a power of two."""
     R = C[None]
-    P = A
+    powers = [A]
     while R.shape[0] < b:
-        R = jnp.concatenate([R, R @ P])
-        P = P @ P
-    return R, P
+        R = jnp.concatenate([R, R @ powers[-1]])
+        powers.append(powers[-1] @ powers[-1])
+    return R, powers
 
 
-def markov_sequence(C, A, B, N: int):
+def markov_block(N: int, k: int) -> int:
+    """Baby steps of ``markov_sequence``: a power of two near ``sqrt(N k)``, at most N."""
+    b = 1 << max(0, round(math.log2(math.sqrt(N * k))))
+    return min(b, 1 << (N.bit_length() - 1))
+
+
+def markov_sequence(C, A, B, N: int, doubled=None):
     """Markov parameters ``C A^t B`` for ``t = 0..N-1``, shaped ``(N, p, k)``.
 
-    Baby steps times giant steps: ``C A^(jb + i) B = (C A^i)(A^(jb) B)`` with ``b`` a
-    power of two near ``sqrt(N k)``. The rows ``C A^i`` (``i < b``, by doubling) and
-    the columns ``A^(jb) B`` (``j < N/b``) cost ``~2 (b + N k / b) n^2`` flops instead
-    of the ``2 N n^2`` of all rows ``C A^t``; one matrix product joins them.
+    Baby steps times giant steps: ``C A^(jb + i) B = (C A^i)(A^(jb) B)`` with ``b =
+    markov_block(N, k)``. The rows ``C A^i`` (``i < b``, by doubling) and the columns
+    ``A^(jb) B`` (``j < N/b``) cost ``~2 (b + N k / b) n^2`` flops instead of the
+    ``2 N n^2`` of all rows ``C A^t``; one matrix product joins them. ``doubled``, where
+    given, is ``_doubling(C, A, b')`` for some ``b' >= b``, shared with other users of
+    the powers.
     """
-    p, k = C.shape[0], B.shape[1]
-    b = 1 << max(0, round(math.log2(math.sqrt(N * k))))
-    b = min(b, 1 << (N.bit_length() - 1))
-    rows, Ab = _rows_and_power(C, A, b)  # (b, p, n), A^b
+    k = B.shape[1]
+    b = markov_block(N, k)
+    rows, powers = _doubling(C, A, b) if doubled is None else doubled
+    rows, Ab = rows[:b], powers[b.bit_length() - 1]  # (b, p, n), A^b
     J = -(-N // b)
 
     def giant(Y, _):
@@ -137,7 +145,7 @@ def markov_sequence(C, A, B, N: int):
 
     _, cols = jax.lax.scan(giant, B, None, length=J)  # (J, n, k)
     out = jnp.einsum("ipn,jnk->jipk", rows, cols)
-    return out.reshape(J * b, p, k)[:N]
+    return out.reshape(J * b, -1, k)[:N]
 
 
 def fft_size(n: int) -> int:
@@ -220,31 +228,35 @@ class Prediction(NamedTuple):
     ok: jnp.ndarray  # bool: Riccati solves converged, result finite
 
 
-def _target_terms(gains: DriverGains, kind: TrialKind, F0):
+def _target_terms(gains: DriverGains, kind: TrialKind, F0, doubled):
     """Columns whose Markov sequences make the look-ahead filter and its start-up
-    correction, plus its anticausal taps ``G(-s) = kappa0 w_s``."""
+    correction, plus its anticausal taps ``G(-s) = kappa0 w_s``; ``doubled`` is
+    ``_doubling(kappa0, A_bar, b)`` with ``b >= n_prev``."""
     n_prev = kind.sizes.n_prev
     MT = gains.M[:, :n_prev]
-    A = gains.A_bar
     # Preview points seen before the first measurement: x_corr = sum_{s>=1} A^s m_s,
     # m_s = sum_{n >= s} M_n F0(n - s).
-    n = jnp.arange(n_prev)
+    n = np.arange(n_prev)
     lag = n[:, None] - n[None, :]
-    TF = jnp.where(lag >= 0, F0[jnp.clip(lag, 0, n_prev - 1)], 0.0)
+    TF = jnp.where(lag >= 0, F0[np.clip(lag, 0, n_prev - 1)], 0.0)
     m = MT @ TF
 
-    # One Horner pass from the farthest point for both: w_s = sum_{n >= s} A^(n-s) M_n,
-    # and u = sum_{s >= 0} A^s m_s, so that x_corr = u - m_0.
-    def horner(wu, inputs):
-        wu = A @ wu + inputs
-        return wu, wu[:, 0]
-
-    wu, ws = jax.lax.scan(horner, jnp.zeros((A.shape[0], 2)),
-                          jnp.stack([MT.T, m.T], axis=2)[::-1])
-    ws = ws[::-1]  # ws[s] = w_s
-    x_corr = wu[:, 1] - m[:, 0]
-    anticausal = ws[1:][::-1] @ gains.kappa0  # G(-S) .. G(-1)
-    return ws[0], x_corr, anticausal
+    # w_0 = sum_n A^n M_n and u = sum_s A^s m_s (x_corr = u - m_0) by pairwise Horner:
+    # sum_i A^i z_i = sum_i A^(2i) (z_2i + A z_(2i+1)), one product with each A^(2^j)
+    # instead of n_prev sequential steps.
+    rows, powers = doubled
+    Z = jnp.stack([MT, m], axis=2)  # (n, n_prev, 2)
+    Z = jnp.pad(Z, ((0, 0), (0, (1 << (n_prev - 1).bit_length()) - n_prev), (0, 0)))
+    for P in powers:
+        if Z.shape[1] == 1:
+            break
+        Z = Z[:, 0::2] + jnp.einsum("ab,bcd->acd", P, Z[:, 1::2])
+    w0, u = Z[:, 0, 0], Z[:, 0, 1]
+    # kappa0 w_s = sum_{n >= s} (kappa0 A^(n-s)) M_n, from the rows kappa0 A^t.
+    Pm = rows[:n_prev, 0] @ MT  # Pm[t, n] = kappa0 A^t M_n
+    s = np.arange(n_prev - 1, 0, -1)[:, None]  # S .. 1
+    taps = jnp.where(n[None] >= s, Pm[np.clip(n[None] - s, 0, None), n[None]], 0.0)
+    return w0, u - m[:, 0], taps.sum(1)
 
 
 # Lag-line lengths the estimator's responses are computed at, besides the whole: a
@@ -314,10 +326,14 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
             gains.B_bar,  # past command
         ]
         anticausal = jnp.zeros(S)
+        doubled = None
         if F0 is not None:
-            w0, x_corr, anticausal = _target_terms(gains, kind_b, F0)
+            b = max(markov_block(N, len(cols) + 2), 1 << (n_prev - 1).bit_length())
+            doubled = _doubling(gains.kappa0[None], gains.A_bar, b)
+            w0, x_corr, anticausal = _target_terms(gains, kind_b, F0, doubled)
             cols += [w0, x_corr]
-        R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N)[:, 0]
+        R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N,
+                            doubled)[:, 0]
         q_v = jnp.zeros(N)
         if measurement is not None:  # measurement noise enters at the measurement time
             def kf(x, mv):

@@ -4,6 +4,7 @@ noise, the sequence tools. Continuity, gradients and infeasible members:
 test_gradients.py."""
 
 import dataclasses
+import types
 
 import dense_reference as ref
 import jax
@@ -26,8 +27,11 @@ from helpers import (
 from jaxdriver import simulate
 from jaxdriver.experiment import TABLE5
 from jaxdriver.plant import Sizes
+from jaxdriver.lqg import DriverGains
 from jaxdriver.simulate import (
+    _doubling,
     _loop,
+    _target_terms,
     map_population,
     markov_sequence,
     predict,
@@ -147,3 +151,31 @@ def test_sequence_tools():
         q = np.asarray(series_quotient(jnp.asarray(e), jnp.asarray(a), N))
         expected = scipy.signal.lfilter([1.0], a[:N], e[:N])  # e / a, term by term
         assert q.shape == (N,) and np.abs(q - expected).max() < 1e-12 * np.abs(expected).max()
+
+
+@pytest.mark.parametrize("n_prev", [13, 16])
+def test_target_terms_are_the_direct_sums(n_prev):
+    """The look-ahead filter's columns by pairwise Horner and its anticausal taps from
+    the rows ``kappa0 A^t`` against the sums written out: ``w_0 = sum_n A^n M_n``,
+    ``x_corr = sum_{s>=1} A^s m_s`` with ``m_s = sum_{n>=s} M_n F0(n-s)``, and ``G(-s) =
+    kappa0 sum_{n>=s} A^(n-s) M_n`` for ``s = S .. 1`` (padded and unpadded point
+    counts)."""
+    rng = np.random.default_rng(3)
+    n = 9
+    A = rng.normal(size=(n, n))
+    A *= 0.95 / max(abs(np.linalg.eigvals(A)))
+    M = rng.normal(size=(n, n_prev + 2))
+    kappa0 = rng.normal(size=n)
+    F0 = rng.normal(size=50)
+    gains = DriverGains(None, jnp.asarray(M), jnp.asarray(A), None, jnp.asarray(kappa0),
+                        None, None)
+    kind = types.SimpleNamespace(sizes=types.SimpleNamespace(n_prev=n_prev))
+    b = 1 << (n_prev - 1).bit_length()
+    w0, x_corr, taps = _target_terms(gains, kind, jnp.asarray(F0),
+                                     _doubling(jnp.asarray(kappa0)[None], jnp.asarray(A), b))
+    P = [np.linalg.matrix_power(A, t) for t in range(n_prev)]
+    w = [sum(P[k - s] @ M[:, k] for k in range(s, n_prev)) for s in range(n_prev)]
+    m = [sum(M[:, k] * F0[k - s] for k in range(s, n_prev)) for s in range(n_prev)]
+    assert rel(w0, w[0]) < 1e-12
+    assert rel(x_corr, sum(P[s] @ m[s] for s in range(1, n_prev))) < 1e-12
+    assert rel(taps, np.array([kappa0 @ w[s] for s in range(n_prev - 1, 0, -1)])) < 1e-12
