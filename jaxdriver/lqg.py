@@ -120,6 +120,12 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     filter's predictions, added exactly afterwards. ``core_cov``, where given, is that
     covariance with its flag (``core_covariance``): it does not depend on the lag line's
     length, so models that differ only there share it.
+    Measured and not taken: the visual updates here and the Kalman gain on only the
+    rows that the member's register bucket can measure (a switch over the buckets; 94
+    of 125 rows for the benchmark's typical member). One preview trial alone, one core:
+    77 -> 67 ms; but a population of 20 on both devices was no faster (best of five,
+    two processes each: 336 and 320 -> 334 and 341 ms per member) for 20-25 % more
+    compile.
     Returns ``(P, ok)``.
     """
     n = model.Phi.shape[0]
@@ -130,12 +136,9 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     Pi_c, ok = core_covariance(model, sizes) if core_cov is None else core_cov
     Pi = jnp.zeros((n, n)).at[jnp.ix_(core, core)].set(Pi_c)
 
-    # The less-delayed channel's rows (the same in H and H_aligned): the visual ones that
-    # can be measured (``measured_rows``) or the two vestibular ones, whichever channel
-    # that is.
-    visual = [rows[:-2] for rows in measured_rows(sizes)]
-    vestibular = np.arange(sizes.n_prev, prec.shape[0])
-    bucket = register_bucket(model, sizes)
+    # The less-delayed channel's rows (the same in H and H_aligned): the visual ones or
+    # the two vestibular ones, whichever channel that is.
+    channels = np.arange(sizes.n_prev), np.arange(sizes.n_prev, prec.shape[0])
     in_target = np.zeros(n, bool)
     in_target[target] = True
 
@@ -164,8 +167,8 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
         return update
 
     def update(X):
-        by_bucket = lambda x: jax.lax.switch(bucket, [update_with(r) for r in visual], x)
-        return jax.lax.cond(model.visual_first, by_bucket, update_with(vestibular), X)
+        return jax.lax.cond(model.visual_first, update_with(channels[0]),
+                            update_with(channels[1]), X)
 
     hold_later = ~model.visual_first
 
@@ -187,8 +190,9 @@ def core_covariance(model: DriverModel, sizes: Sizes):
     DARE, and the solve's flag: the register cut at the shortest length that holds the
     measured entries (up to ``n_p + 2``: visual row ``n`` reads ``n`` and ``n + 1``);
     a lax.map'ed member runs only its own branch."""
-    return jax.lax.switch(register_bucket(model, sizes),
-                          [partial(_core_filter, model, sizes, b) for b in register_buckets(sizes)])
+    buckets = register_buckets(sizes)
+    index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
+    return jax.lax.switch(index, [partial(_core_filter, model, sizes, b) for b in buckets])
 
 
 # Register lengths of the core DARE on preview trials: its cost is cubic in the core
@@ -209,26 +213,6 @@ def register_buckets(sizes: Sizes) -> tuple[int, ...]:
         return (top,)
     return tuple(sorted({math.ceil(top * i / REGISTER_BUCKETS)
                          for i in range(1, REGISTER_BUCKETS + 1)}))
-
-
-def register_bucket(model: DriverModel, sizes: Sizes):
-    """Index into ``register_buckets`` of the shortest register that holds the measured
-    entries (up to ``n_p + 2``); the last where none is that long (no register)."""
-    buckets = register_buckets(sizes)
-    return jnp.minimum(jnp.sum(jnp.asarray(buckets) < model.n_p + 3), len(buckets) - 1)
-
-
-def measured_rows(sizes: Sizes) -> list[np.ndarray]:
-    """For each register bucket, the measurement rows that can have a non-zero precision:
-    the visual rows reading the bucket's register (row ``j`` reads ``j, j + 1``; those
-    beyond are masked preview points) and the two vestibular rows. The Kalman gain's
-    other columns are zero, and solves on these rows alone cost ``O(m^2 n)`` less.
-    Without a register (no target) every visual row can be measured."""
-    vestibular = np.arange(sizes.n_prev, sizes.n_prev + 2)
-    if sizes.n_reg == 0:
-        return [np.arange(sizes.n_prev + 2)]
-    return [np.r_[np.arange(min(b - 1, sizes.n_prev)), vestibular]
-            for b in register_buckets(sizes)]
 
 
 def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
@@ -292,19 +276,10 @@ def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> Dr
     K, ok_lqr = preview_lqr_gain(model, q_delta, sizes)
 
     P, ok_kf = filter_covariance(model, sizes, core_cov)
-    n, m = model.H.shape[1], model.H.shape[0]
-
-    def on_rows(rows):  # the gain on the rows that can be measured; zero elsewhere
-        def gain(P):
-            H_times = lambda X: h_times(model, sizes, X)[rows]
-            M = current_gain(P, model.H[rows], model.precision[rows], H_times)
-            A_bar = model.Phi - M @ H_times(model.Phi)  # (I - M H) Phi
-            B_bar = model.Gam[:, 0] - M @ H_times(model.Gam[:, :1])[:, 0]
-            return jnp.zeros((n, m)).at[:, rows].set(M), A_bar, B_bar
-        return gain
-
-    M, A_bar, B_bar = jax.lax.switch(register_bucket(model, sizes),
-                                     [on_rows(r) for r in measured_rows(sizes)], P)
+    H_times = partial(h_times, model, sizes)
+    M = current_gain(P, model.H, model.precision, H_times)
+    A_bar = model.Phi - M @ H_times(model.Phi)  # (I - M H) Phi
+    B_bar = model.Gam[:, 0] - M @ H_times(model.Gam[:, :1])[:, 0]
 
     # s_i = -K Phi^i, i = 0..d_max: the present from base time (filter-then-predict).
     def step(s, _):

@@ -16,8 +16,6 @@ from jaxdriver.lqg import (
     core_dare_inputs,
     driver_gains,
     filter_covariance,
-    measured_rows,
-    register_bucket,
     register_buckets,
 )
 from jaxdriver.plant import N_PLANT, core_states, driver_model, h_times, phi_times
@@ -176,29 +174,6 @@ def test_short_register_filter_equals_the_whole_register():
             assert rel(short, ref) < 1e-11, (nb, T_p)
             checked += 1
     assert checked >= 2 * (len(buckets) - 2)
-
-
-def test_measured_rows_hold_every_measurement():
-    """The Kalman gain is solved on ``measured_rows`` of the member's register bucket
-    alone: every row with a non-zero precision is among them, for parameter sets across
-    the search box, with preview, target only and no target (every visual row there)."""
-    pop = random_params(40, seed=11)
-    for trial in ("A7", "A1", "A3"):
-        _, cond, _, kind = setup(trial, 10)
-        rows = measured_rows(kind.sizes)
-        assert all(np.all(np.diff(r) > 0) for r in rows)
-        used = set()
-        for i in range(40):
-            model = driver_model(jax.tree.map(lambda x: x[i], pop), cond, kind, TS)
-            b = int(register_bucket(model, kind.sizes))
-            used.add(b)
-            left_out = np.setdiff1d(np.arange(model.precision.shape[0]), rows[b])
-            assert np.all(np.asarray(model.precision)[left_out] == 0), (trial, i)
-            assert np.all(np.asarray(model.precision)[rows[b][:-2]][: int(model.n_p) + 1] > 0)
-        if trial == "A7":
-            assert len(used) >= 4  # several buckets exercised
-        else:  # a register no longer than the points, or none: every row
-            assert len(rows) == 1 and np.array_equal(rows[0], np.arange(kind.sizes.n_prev + 2))
 
 
 def test_structured_products_are_the_dense_ones():
