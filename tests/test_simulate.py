@@ -26,8 +26,8 @@ from helpers import (
 
 from jaxdriver import simulate
 from jaxdriver.experiment import TABLE5
-from jaxdriver.plant import Sizes
 from jaxdriver.lqg import DriverGains
+from jaxdriver.plant import Sizes
 from jaxdriver.simulate import (
     _doubling,
     _loop,
