@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdriver.blas import matmul as mm
 from jaxdriver.forcing import TARGET_FILTER
 from jaxdriver.plant import (
     CONTROLLED_STATES,
@@ -161,7 +162,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
             # (a symmetric factor would need sqrt(w), and lose the slope at w = 0).
             HX = times(X)
             S = jnp.eye(rows.size) + w[:, None] * times(HX.T).T
-            X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
+            X = X - mm(HX.T, jnp.linalg.solve(S, w[:, None] * HX))
             return 0.5 * (X + X.T)
 
         return update
@@ -226,7 +227,7 @@ def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
     if nb < sizes.n_reg:
         Phi = Phi.at[n_keep - 1, FT].set(TARGET_FILTER.C)
     H = model.H_aligned[:, kept]
-    G = (H.T * model.precision) @ H
+    G = mm(H.T * model.precision, H)
     q = jnp.diag(model.Qn)  # diagonal: Gam Qn Gam' has rank 4, its factor is Gam Qn^1/2
     L = model.Gam[kept] * jnp.where(q > 0, jnp.sqrt(jnp.where(q > 0, q, 1.0)), 0.0)
     return Phi.T, G, L
@@ -268,7 +269,7 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     Psi = Psi.at[n_keep:].set(jnp.where(lag >= 0, h[np.clip(lag, 0, s - 1)], 0.0))
     Psi = Psi.at[ft].set((Fs[::-1] @ b).T)  # F^(s-1-i) b
     q = model.Qn[3, 3]
-    return T @ Pi @ T.T + q * (Psi @ Psi.T), sol.ok
+    return mm(mm(T, Pi), T.T) + q * mm(Psi, Psi.T), sol.ok
 
 
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> DriverGains:
@@ -278,7 +279,7 @@ def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> Dr
     P, ok_kf = filter_covariance(model, sizes, core_cov)
     H_times = partial(h_times, model, sizes)
     M = current_gain(P, model.H, model.precision, H_times)
-    A_bar = model.Phi - M @ H_times(model.Phi)  # (I - M H) Phi
+    A_bar = model.Phi - mm(M, H_times(model.Phi))  # (I - M H) Phi
     B_bar = model.Gam[:, 0] - M @ H_times(model.Gam[:, :1])[:, 0]
 
     # s_i = -K Phi^i, i = 0..d_max: the present from base time (filter-then-predict).

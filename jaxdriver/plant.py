@@ -42,6 +42,7 @@ from jaxdriver.experiment import (
     TrialSpec,
     params_for_vehicle,
 )
+from jaxdriver.blas import matmul as mm
 from jaxdriver.forcing import LATERAL_FILTER, TARGET_FILTER, yaw_filter, zoh
 
 # Vestibular dynamics (eqs. 6-7).
@@ -457,7 +458,7 @@ def _shift_sources(sizes: Sizes) -> tuple[np.ndarray, np.ndarray]:
 def phi_times(Phi, sizes: Sizes, X):
     """``Phi @ X`` by structure: a product over the plant's columns and gathers for the
     shifts, ``O(26 n k)`` instead of ``O(n^2 k)``."""
-    Y = Phi[:, :N_PLANT] @ X[:N_PLANT]
+    Y = mm(Phi[:, :N_PLANT], X[:N_PLANT])
     rows = np.arange(sizes.n_state)
     for src in _shift_sources(sizes):
         has = src >= 0

@@ -27,7 +27,8 @@ from 62 to 32 ms, and with the factor's scale in ``U`` rounding-level perturbati
 the data move the solution less than they moved the step-by-step one's (up to 7e-12
 against 3e-11, relative, on the search-box sample of the tests; dense doubling 2e-12).
 Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
-the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path;
+the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path (the
+products now go to OpenBLAS one at a time instead, ``jaxdriver.blas``);
 float32 doubling, 6e-6 relative error before any refinement; and finishing on a small
 DARE in the slow subspace (G and H projected on it as well), 65 ms, but with an
 orthonormal basis of that subspace it amplifies rounding about 1000x on ill-conditioned
@@ -52,6 +53,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxdriver.blas import matmul as mm
 
 SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
 # Stop when one step changes X by less than this (relative). Convergence is quadratic
@@ -82,7 +85,7 @@ class RiccatiSolution(NamedTuple):
 def riccati_map(X, A, G, H):
     """One application of the Riccati operator ``A' X (I + G X)^-1 A + H``."""
     n = X.shape[0]
-    return A.T @ X @ jnp.linalg.solve(jnp.eye(n) + G @ X, A) + H
+    return mm(mm(A.T, X), jnp.linalg.solve(jnp.eye(n) + mm(G, X), A)) + H
 
 
 def _sda_factored_step(A, G, L):
@@ -90,16 +93,16 @@ def _sda_factored_step(A, G, L):
     ``Y = I + L'GL``, ``W^-1 = I - GL Y^-1 L'`` and ``H1 = L L' + (A'L) Y^-1 (A'L)'``, so
     the factor doubles its columns and no ``n x n`` inverse or product with ``H`` is
     formed: ``6 n^3 + 10 n^2 r`` flops against ``20 n^3``."""
-    GL = G @ L
-    Y = jnp.eye(L.shape[1]) + L.T @ GL
+    GL = mm(G, L)
+    Y = jnp.eye(L.shape[1]) + mm(L.T, GL)
     R = jnp.linalg.cholesky(0.5 * (Y + Y.T))  # Y >= I: well conditioned
     Rinv = jax.scipy.linalg.solve_triangular(R, jnp.eye(L.shape[1]), lower=True)
-    GLc = GL @ Rinv.T  # GL Y^-1 GL' = GLc GLc', as Y^-1 = Rinv' Rinv
-    WA = A - GLc @ (Rinv @ (L.T @ A))
-    WG = G - GLc @ GLc.T
-    A1 = A @ WA
-    G1 = G + A @ WG @ A.T
-    L1 = jnp.concatenate([L, A.T @ (L @ Rinv.T)], axis=1)
+    GLc = mm(GL, Rinv.T)  # GL Y^-1 GL' = GLc GLc', as Y^-1 = Rinv' Rinv
+    WA = A - mm(GLc, mm(Rinv, mm(L.T, A)))
+    WG = G - mm(GLc, GLc.T)
+    A1 = mm(A, WA)
+    G1 = G + mm(mm(A, WG), A.T)
+    L1 = jnp.concatenate([L, mm(A.T, mm(L, Rinv.T))], axis=1)
     return A1, 0.5 * (G1 + G1.T), L1
 
 
@@ -110,11 +113,11 @@ def _dense_step(state):
     # triangular solves run at about half its matrix-product speed, so this step is
     # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
     # residuals and the scipy comparisons keep the same digits.)
-    Winv = jnp.linalg.inv(jnp.eye(n) + Gk @ Hk)
-    WA, WG = Winv @ Ak, Winv @ Gk
-    A1 = Ak @ WA
-    G1 = Gk + Ak @ WG @ Ak.T
-    H1 = Hk + Ak.T @ Hk @ WA
+    Winv = jnp.linalg.inv(jnp.eye(n) + mm(Gk, Hk))
+    WA, WG = mm(Winv, Ak), mm(Winv, Gk)
+    A1 = mm(Ak, WA)
+    G1 = Gk + mm(mm(Ak, WG), Ak.T)
+    H1 = Hk + mm(mm(Ak.T, Hk), WA)
     G1 = 0.5 * (G1 + G1.T)
     H1 = 0.5 * (H1 + H1.T)
     return k + 1, A1, G1, H1, _change(H1 - Hk, H1)
@@ -140,10 +143,10 @@ def _low_rank_factor(A, rank: int):
     """``A ~ U V'`` with ``rank`` columns, ``V`` orthonormal and the scale in ``U`` (a
     range finder's), and whether it reproduces ``A`` to rounding (``LOW_RANK_RTOL``)."""
     omega = jnp.asarray(np.random.default_rng(0).standard_normal((A.shape[0], rank)))
-    Q, _ = jnp.linalg.qr(A @ omega)  # A ~ Q (A' Q)'
-    V, S, Yt = jnp.linalg.svd(A.T @ Q, full_matrices=False)
-    U = (Q @ Yt.T) * S
-    return U, V, _change(A - U @ V.T, A) <= LOW_RANK_RTOL
+    Q, _ = jnp.linalg.qr(mm(A, omega))  # A ~ Q (A' Q)'
+    V, S, Yt = jnp.linalg.svd(mm(A.T, Q), full_matrices=False)
+    U = mm(Q, Yt.T) * S
+    return U, V, _change(A - mm(U, V.T), A) <= LOW_RANK_RTOL
 
 
 def _low_rank_finish(state, rank: int):
@@ -177,13 +180,14 @@ def _low_rank_finish(state, rank: int):
 
     def low_rank(s):
         k, _, Gk, Hk, delta = s
-        X = jnp.linalg.solve(jnp.eye(n) + Gk @ Hk, jnp.concatenate([U, Gk @ V], axis=1))
+        X = jnp.linalg.solve(jnp.eye(n) + mm(Gk, Hk),
+                             jnp.concatenate([U, mm(Gk, V)], axis=1))
         X1, X2 = X[:, :rank], X[:, rank:]  # W^-1 U, W^-1 G V
-        c = V.T @ X2
-        alpha = U.T @ (Hk @ X1)
-        small = (k, V.T @ X1, 0.5 * (c + c.T), 0.5 * (alpha + alpha.T), delta)
+        c = mm(V.T, X2)
+        alpha = mm(U.T, mm(Hk, X1))
+        small = (k, mm(V.T, X1), 0.5 * (c + c.T), 0.5 * (alpha + alpha.T), delta)
         Sigma = jax.lax.while_loop(_not_done, _dense_step, small)[3]
-        return Hk + V @ Sigma @ V.T
+        return Hk + mm(mm(V, Sigma), V.T)
 
     def dense(s):
         return jax.lax.while_loop(_not_done, _dense_step, s)[3]
@@ -201,7 +205,7 @@ def _sda(A, G, H, L=None, rank: int | None = None):
         while 3 * L.shape[1] <= 2 * n:
             A, G, L = _sda_factored_step(A, G, L)
             k0 += 1
-        H = L @ L.T
+        H = mm(L, L.T)
     if rank is None:
         rank = _finish_rank(n)
         low_rank = rank is not None
@@ -245,7 +249,7 @@ def _solve_fwd(A, G, H):
 def closed_loop(X, A, G):
     """``Ac = (I + G X)^-1 A``: the derivative of the Riccati map at X is ``Ac' dX Ac``."""
     n = X.shape[0]
-    return jnp.linalg.solve(jnp.eye(n) + G @ X, A)
+    return jnp.linalg.solve(jnp.eye(n) + mm(G, X), A)
 
 
 def solve_stein(Ac, Q, rtol: float | None = None):
@@ -261,7 +265,7 @@ def solve_stein(Ac, Q, rtol: float | None = None):
     if rtol is None:
         def body(_, state):
             Ak, L = state
-            return Ak @ Ak, L + Ak @ L @ Ak.T
+            return mm(Ak, Ak), L + mm(mm(Ak, L), Ak.T)
 
         _, L = jax.lax.fori_loop(0, SMITH_ITERS, body, (Ac, Q))
         return L
@@ -272,10 +276,10 @@ def solve_stein(Ac, Q, rtol: float | None = None):
 
     def body(state):
         k, Ak, L, _ = state
-        step = Ak @ L @ Ak.T
+        step = mm(mm(Ak, L), Ak.T)
         L = L + step
         change = jnp.linalg.norm(step) / jnp.maximum(jnp.linalg.norm(L), 1e-300)
-        return k + 1, Ak @ Ak, L, change
+        return k + 1, mm(Ak, Ak), L, change
 
     n = Ac.shape[0]
     rank = _finish_rank(n)
@@ -291,9 +295,9 @@ def solve_stein(Ac, Q, rtol: float | None = None):
 
     def low_rank(s):
         k, _, L, change = s
-        C = V.T @ U
-        Sigma = jax.lax.while_loop(cond, body, (k, C, V.T @ L @ V, change))[2]
-        return L + U @ (0.5 * (Sigma + Sigma.T)) @ U.T
+        C = mm(V.T, U)
+        Sigma = jax.lax.while_loop(cond, body, (k, C, mm(mm(V.T, L), V), change))[2]
+        return L + mm(mm(U, 0.5 * (Sigma + Sigma.T)), U.T)
 
     return jax.lax.cond(fits & cond(state), low_rank,
                         lambda s: jax.lax.while_loop(cond, body, s)[2], state)
@@ -317,14 +321,14 @@ _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
 def _factored_impl(A, G, L):
-    return _solve_impl(A, G, L @ L.T, L)
+    return _solve_impl(A, G, mm(L, L.T), L)
 
 
 _solve_factored = jax.custom_vjp(_factored_impl)
 
 
 def _factored_fwd(A, G, L):
-    H = L @ L.T
+    H = mm(L, L.T)
     sol = _solve_impl(A, G, H, L)
     return sol, (sol.X, sol.ok, A, G, H, L)
 
@@ -332,7 +336,7 @@ def _factored_fwd(A, G, L):
 def _factored_bwd(res, cot):
     *res, L = res
     gA, gG, gH = _solve_bwd(tuple(res), cot)
-    return gA, gG, (gH + gH.T) @ L  # H = L L'
+    return gA, gG, mm(gH + gH.T, L)  # H = L L'
 
 
 _solve_factored.defvjp(_factored_fwd, _factored_bwd)

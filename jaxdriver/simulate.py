@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental.shard_map import shard_map as _shard_map
 
+from jaxdriver.blas import matmul as mm
 from jaxdriver.experiment import (
     SEARCH_BOUNDS,
     TRIALS,
@@ -113,8 +114,8 @@ def _doubling(C, A, b: int):
     R = C[None]
     powers = [A]
     while R.shape[0] < b:
-        R = jnp.concatenate([R, R @ powers[-1]])
-        powers.append(powers[-1] @ powers[-1])
+        R = jnp.concatenate([R, mm(R.reshape(-1, A.shape[0]), powers[-1]).reshape(R.shape)])
+        powers.append(mm(powers[-1], powers[-1]))
     return R, powers
 
 
@@ -141,11 +142,12 @@ def markov_sequence(C, A, B, N: int, doubled=None):
     J = -(-N // b)
 
     def giant(Y, _):
-        return Ab @ Y, Y
+        return mm(Ab, Y), Y
 
     _, cols = jax.lax.scan(giant, B, None, length=J)  # (J, n, k)
-    out = jnp.einsum("ipn,jnk->jipk", rows, cols)
-    return out.reshape(J * b, -1, k)[:N]
+    n, p = A.shape[0], rows.shape[1]
+    out = mm(rows.reshape(b * p, n), cols.transpose(1, 0, 2).reshape(n, J * k))
+    return out.reshape(b, p, J, k).transpose(2, 0, 1, 3).reshape(J * b, p, k)[:N]
 
 
 def fft_size(n: int) -> int:
@@ -239,7 +241,7 @@ def _target_terms(gains: DriverGains, kind: TrialKind, F0, doubled):
     n = np.arange(n_prev)
     lag = n[:, None] - n[None, :]
     TF = jnp.where(lag >= 0, F0[np.clip(lag, 0, n_prev - 1)], 0.0)
-    m = MT @ TF
+    m = mm(MT, TF)
 
     # w_0 = sum_n A^n M_n and u = sum_s A^s m_s (x_corr = u - m_0) by pairwise Horner:
     # sum_i A^i z_i = sum_i A^(2i) (z_2i + A z_(2i+1)), one product with each A^(2^j)
@@ -250,10 +252,11 @@ def _target_terms(gains: DriverGains, kind: TrialKind, F0, doubled):
     for P in powers:
         if Z.shape[1] == 1:
             break
-        Z = Z[:, 0::2] + jnp.einsum("ab,bcd->acd", P, Z[:, 1::2])
+        odd = Z[:, 1::2]
+        Z = Z[:, 0::2] + mm(P, odd.reshape(odd.shape[0], -1)).reshape(odd.shape)
     w0, u = Z[:, 0, 0], Z[:, 0, 1]
     # kappa0 w_s = sum_{n >= s} (kappa0 A^(n-s)) M_n, from the rows kappa0 A^t.
-    Pm = rows[:n_prev, 0] @ MT  # Pm[t, n] = kappa0 A^t M_n
+    Pm = mm(rows[:n_prev, 0], MT)  # Pm[t, n] = kappa0 A^t M_n
     s = np.arange(n_prev - 1, 0, -1)[:, None]  # S .. 1
     taps = jnp.where(n[None] >= s, Pm[np.clip(n[None] - s, 0, None), n[None]], 0.0)
     return w0, u - m[:, 0], taps.sum(1)
@@ -340,7 +343,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
                 x = gains.A_bar @ x + mv
                 return x, gains.kappa0 @ x
 
-            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), measurement @ M.T)
+            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), mm(measurement, M.T))
         return R, anticausal, gains.kappa, gains.ok, q_v
 
     index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
