@@ -32,6 +32,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdriver.blas import matmul as mm
 from jaxdriver.experiment import (
     NO_PREVIEW_T_P,
     PHYSICAL_RANGE,
@@ -42,7 +43,6 @@ from jaxdriver.experiment import (
     TrialSpec,
     params_for_vehicle,
 )
-from jaxdriver.blas import matmul as mm
 from jaxdriver.forcing import LATERAL_FILTER, TARGET_FILTER, yaw_filter, zoh
 
 # Vestibular dynamics (eqs. 6-7).

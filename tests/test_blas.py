@@ -70,7 +70,7 @@ def test_switched_off_products_stay_in_xla():
             "a = np.ones((60, 60)); "
             "print('jaxdriver_dgemm' in str(jax.make_jaxpr(matmul)(a, a)), "
             "float(matmul(a, a)[0, 0]))")
-    env = dict(os.environ, JAXDRIVER_BLAS="0")
+    env = {**os.environ, "JAXDRIVER_BLAS": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
     assert out == ["False", "60.0"]
