@@ -1,6 +1,6 @@
 """Matrix products through scipy's OpenBLAS on the CPU.
 
-XLA's CPU matrix product for float64 (Eigen, as jaxlib is built) runs at about a
+XLA's CPU matrix product for float64 runs at about a
 third of OpenBLAS's speed on this project's machines: 123 x 123 times 123 x 170, one
 core, 0.50 ms against 0.18 ms; 170^3 0.88 against 0.34 ms. The model's cost is such
 products (doubling, Riccati steps, Markov parameters), so ``matmul`` sends the large
@@ -84,24 +84,30 @@ _EXECUTE = 3  # XLA_FFI_ExecutionStage_EXECUTE
 _OK = None  # a null XLA_FFI_Error*
 _HANDLER = C.CFUNCTYPE(C.c_void_p, C.POINTER(_CallFrame))
 _keep: list = []  # the ctypes objects XLA holds pointers to
+_state: bool | None = None  # whether the handler is registered and checked (_available)
 
 
-def _capsule_pointer(capsule) -> int:
+def _capsule_api():
+    """Python's capsule functions with their C prototypes."""
     api = C.pythonapi
     api.PyCapsule_GetName.restype = C.c_char_p
     api.PyCapsule_GetName.argtypes = [C.py_object]
     api.PyCapsule_GetPointer.restype = C.c_void_p
     api.PyCapsule_GetPointer.argtypes = [C.py_object, C.c_char_p]
-    return api.PyCapsule_GetPointer(capsule, api.PyCapsule_GetName(capsule))
+    api.PyCapsule_New.restype = C.py_object
+    api.PyCapsule_New.argtypes = [C.c_void_p, C.c_char_p, C.c_void_p]
+    return api
 
 
 def _register() -> None:
     from scipy.linalg import cython_blas
 
+    api = _capsule_api()
+    scipy_dgemm = cython_blas.__pyx_capi__["dgemm"]
     i, d = C.POINTER(C.c_int), C.POINTER(C.c_double)
     dgemm = C.CFUNCTYPE(None, C.c_char_p, C.c_char_p, i, i, i, d, C.c_void_p, i,
                         C.c_void_p, i, d, C.c_void_p, i)(
-        _capsule_pointer(cython_blas.__pyx_capi__["dgemm"]))
+        api.PyCapsule_GetPointer(scipy_dgemm, api.PyCapsule_GetName(scipy_dgemm)))
     one, zero, no = C.c_double(1.0), C.c_double(0.0), b"N"
 
     def handler(frame_ptr):
@@ -128,10 +134,7 @@ def _register() -> None:
         return _OK
 
     fn = _HANDLER(handler)
-    capsule = C.pythonapi.PyCapsule_New
-    capsule.restype = C.py_object
-    capsule.argtypes = [C.c_void_p, C.c_char_p, C.c_void_p]
-    cap = capsule(C.cast(fn, C.c_void_p).value, b"xla._CUSTOM_CALL_TARGET", None)
+    cap = api.PyCapsule_New(C.cast(fn, C.c_void_p).value, b"xla._CUSTOM_CALL_TARGET", None)
     jax.ffi.register_ffi_target(_TARGET, cap, platform="cpu", api_version=1)
     _keep.extend([fn, cap, dgemm, one, zero])
 
@@ -165,9 +168,6 @@ def _available() -> bool:
                 warnings.warn(f"jaxdriver.blas: OpenBLAS products unavailable ({err}); "
                               "using XLA's matrix products", stacklevel=2)
     return _state
-
-
-_state: bool | None = None
 
 
 @jax.custom_vjp
