@@ -1,6 +1,7 @@
 """jaxdriver: the Nash & Cole driver steering model with human sensory dynamics in JAX."""
 
 import os
+import re
 
 # CPU threads. jaxlib's LAPACK calls (LU solves) go to scipy's OpenBLAS, whose idle
 # worker threads spin: with them one busy process kept both cores busy, and two JAX
@@ -12,12 +13,18 @@ import os
 # backend start (import jaxdriver before scipy to get the OpenBLAS setting). Under
 # jax 0.6's CPU runtime a large matrix product still uses both cores whatever the Eigen
 # flag says, so on product-bound work two devices gain less (README, Performance).
-# The runtime without thunks (--xla_cpu_use_thunk_runtime=false) was measured and not
-# taken: the filter's DARE ran 2x faster on one core, but a population on two devices
-# 1.4x slower (171 against 120 ms a member), and single programs erratically (+11 ms
-# on a preview trial from one added matrix-vector product).
+# The runtime without thunks (--xla_cpu_use_thunk_runtime=false) is refused: under jax
+# 0.6.2 it got the whole-experiment predictions wrong (a population of 4 on the 14
+# trials: the trials with a target flagged failed, or finite garbage flagged good, on one
+# device; on two every trial; with or without jaxdriver.blas) while small programs (a
+# DARE, solves, transforms) came out right. It
+# was slower too (a population on two devices 171 against 120 ms a member, before the
+# blas products; 394 against 330 ms with them).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _flags = os.environ.get("XLA_FLAGS", "")
+if re.search(r"xla_cpu_use_thunk_runtime=(false|0)\b", _flags, re.IGNORECASE):
+    raise RuntimeError("jaxdriver: XLA_FLAGS sets --xla_cpu_use_thunk_runtime=false, under "
+                       "which XLA's CPU runtime computes wrong predictions; remove that flag")
 if "xla_cpu_multi_thread_eigen" not in _flags:
     os.environ["XLA_FLAGS"] = (_flags + " --xla_cpu_multi_thread_eigen=false").strip()
 
