@@ -29,11 +29,11 @@ N = 1,500 the prediction was off the dense reference by 100 %.
 Measured and not taken: the quotient from the first 4,096 coefficients of ``1 / (1 - l)``
 alone (where their last half had decayed below 1e-13 of the peak; else the power
 series). That inverse is the closed loop's response and decays at the controller's rate:
-on the benchmark's population to rounding (~3e-15 of its peak) within ~2,000 samples, on
-every kind of trial. One product of length ~N then replaces the Newton steps to N/2 and
-three products: 3.1 -> 1.7 ms for the division alone, one core, but a trial without
-target was no faster in place (best of seven, 15.8 against 16.2 ms) nor a population of
-20 on both devices (308 against 309 ms per member, best of five).
+on the benchmark's population to rounding (~3e-15 of its peak) within ~2,000 samples (the
+first trial of each kind, 7-8 members). One product of length ~N then replaces the
+Newton steps to N/2 and three products: 3.1 -> 1.7 ms for the division alone, one core,
+but a trial without target was no faster in place (best of seven, 15.8 against 16.2 ms)
+nor a population of 20 on both devices (308 against 309 ms per member, best of five).
 """
 
 from __future__ import annotations
