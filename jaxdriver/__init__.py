@@ -17,9 +17,8 @@ import re
 # 0.6.2 it got the whole-experiment predictions wrong (a population of 4 on the 14
 # trials: the trials with a target flagged failed, or finite garbage flagged good, on one
 # device; on two every trial; with or without jaxdriver.blas) while small programs (a
-# DARE, solves, transforms) came out right. It
-# was slower too (a population on two devices 171 against 120 ms a member, before the
-# blas products; 394 against 330 ms with them).
+# DARE, solves, transforms) came out right. It was slower too (a population on two
+# devices 171 against 120 ms a member before the blas products, 394 against 330 with).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _flags = os.environ.get("XLA_FLAGS", "")
 if re.search(r"xla_cpu_use_thunk_runtime=(false|0)\b", _flags, re.IGNORECASE):

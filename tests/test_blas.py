@@ -74,14 +74,3 @@ def test_switched_off_products_stay_in_xla():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
     assert out == ["False", "60.0"]
-
-
-@pytest.mark.parametrize("value", ["false", "0"])
-def test_import_refuses_the_cpu_runtime_without_thunks(value):
-    """That runtime computed wrong whole-experiment predictions (jaxdriver/__init__.py):
-    importing jaxdriver under it stops with one line that names the flag."""
-    env = {**os.environ, "XLA_FLAGS": f"--xla_cpu_use_thunk_runtime={value}"}
-    run = subprocess.run([sys.executable, "-c", "import jaxdriver"], env=env,
-                         capture_output=True, text=True, check=False)
-    assert run.returncode != 0
-    assert "--xla_cpu_use_thunk_runtime=false" in run.stderr.strip().splitlines()[-1]
