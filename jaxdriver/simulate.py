@@ -296,23 +296,36 @@ def command_response(cond: Conditions, w_nm, z_nm, N: int, L: int, Ts: float):
     return jnp.fft.rfft(h_u.T, L)
 
 
-def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind, Ts: float,
-          noise=None, h_spectra=None):
+class _Estimator(NamedTuple):
+    """The driver's side of a trial's closed loop, as sequences (``_estimator``)."""
+
+    R: jnp.ndarray  # (N, 5 or 7) Markov sequences of the estimator's columns
+    anticausal: jnp.ndarray  # (n_prev - 1,) the look-ahead filter's anticausal taps
+    kappa: jnp.ndarray  # (d_max,) the commands in flight
+    D: jnp.ndarray  # base delay in samples
+    q_v: jnp.ndarray  # (N,) measurement noise's effect on the command (0 without noise)
+    ok: jnp.ndarray  # parameters admitted and Riccati solves converged
+
+
+def _target(p: DriverParams, sig: TrialSignals, kind: TrialKind, Ts: float):
+    """``ft~(i)``, ``i = 0 .. N + n_prev - 2``, the shifted target (None without one);
+    ``p`` guarded."""
+    if not kind.has_target:
+        return None
+    _, T_t = effective_preview(kind.uses_preview, p)
+    return fractional_delay(sig.f_t, T_t / Ts, sig.f_t.shape[0] + kind.sizes.n_prev - 1)
+
+
+def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
+               Ts: float, measurement=None) -> _Estimator:
+    """Gains and Markov sequences of one trial: the Riccati solves and the matrix
+    work, with control flow (a lag-line switch, while loops), so members and trials run
+    it one at a time (lax.map)."""
     N = sig.f_t.shape[0]
     sizes = kind.sizes
-    L = fft_length(N, kind)
-    if sig.free.shape[-1] != L // 2 + 1:
-        raise ValueError("the trial signals were prepared for another trial kind "
-                         "(trial_signals(cond, kind, ...) with this kind)")
-    if h_spectra is None:
-        h_spectra = command_response(cond, p.w_nm, p.z_nm, N, L, Ts)
     p, admitted = guard(p, kind, Ts)
-
     S = sizes.n_prev - 1
-    F0 = None
-    if kind.has_target:
-        _, T_t = effective_preview(kind.uses_preview, p)
-        F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
+    F0 = _target(p, sig, kind, Ts)
 
     # The estimator on the shortest lag line that holds the relative delay; its core
     # covariance does not depend on the line, so it is solved once, outside.
@@ -321,7 +334,6 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
              for b in lengths]
     model = driver_model(p, cond, kinds[0], Ts)
     core_cov = core_covariance(model, kinds[0].sizes)
-    process, measurement = (None, None) if noise is None else noise
 
     def responses(kind_b):
         model_b = driver_model(p, cond, kind_b, Ts)
@@ -357,6 +369,26 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
     R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(
         index, [functools.partial(responses, kb) for kb in kinds])
+    return _Estimator(R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
+
+
+def _closed_loop(p: DriverParams, sig: TrialSignals, kind: TrialKind, Ts: float, h_spectra,
+                 est: _Estimator, process=None) -> Prediction:
+    """The closed loop's convolutions and the command's series quotient, given the
+    estimator's sequences: transforms and elementwise work only, no control flow, so a
+    group's trials run it vmapped (each transform then takes the group's sequences in
+    one call: a batch of 4 costs ~0.45 ms a sequence against 0.73 ms alone, length
+    24,576, one core)."""
+    N = sig.f_t.shape[0]
+    sizes = kind.sizes
+    L = fft_length(N, kind)
+    if sig.free.shape[-1] != L // 2 + 1:
+        raise ValueError("the trial signals were prepared for another trial kind "
+                         "(trial_signals(cond, kind, ...) with this kind)")
+    p, _ = guard(p, kind, Ts)
+    S = sizes.n_prev - 1
+    F0 = _target(p, sig, kind, Ts)
+    R, anticausal, kappa = est.R, est.anticausal, est.kappa
 
     # Spectra of integer delays, z^-i on the transform's grid: gathers from the L-th
     # roots of unity, the exponent reduced mod L in integers (an exp per call costs
@@ -381,7 +413,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
 
     # Loop: the command's effect on itself, through the world and through the
     # driver's own knowledge of it (the last two short or shifted: in time).
-    D = model.D
+    D = est.D
     j = jnp.arange(sizes.d_max)
     t = jnp.arange(N)
     kappa_seq = jnp.zeros(N).at[jnp.where(j < D, D - j, 0)].add(kappa)
@@ -409,14 +441,24 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
                  - fractional_delay(early, late_by - S, N))
     else:
         drive = drive[:N]
-    if noise is not None:  # process noise enters the world, not the driver's knowledge
-        drive = drive + _conv(tw, process, N) + q_v
+    if process is not None:  # process noise enters the world, not the driver's knowledge
+        drive = drive + _conv(tw, process, N) + est.q_v
 
     command = series_quotient(drive, (-loop).at[0].add(1.0), N)
     applied = command if process is None else command + process
     delta = jnp.fft.irfft(h_delta * F(applied), L)[:N]
-    ok = admitted & gains_ok & jnp.all(jnp.isfinite(delta))
+    ok = est.ok & jnp.all(jnp.isfinite(delta))
     return Prediction(jnp.where(ok, delta, 0.0), jnp.where(ok, command, 0.0), ok)
+
+
+def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind, Ts: float,
+          noise=None):
+    """One trial's closed loop; ``noise = (w, v)`` the driver noises, or None."""
+    process, measurement = (None, None) if noise is None else noise
+    est = _estimator(p, cond, sig, kind, Ts, measurement)
+    N = sig.f_t.shape[0]
+    h_spectra = command_response(cond, p.w_nm, p.z_nm, N, fft_length(N, kind), Ts)
+    return _closed_loop(p, sig, kind, Ts, h_spectra, est, process)
 
 
 def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
@@ -512,9 +554,10 @@ def noise_rms(p: DriverParams, cond: Conditions, kind: TrialKind, Ts: float):
 
 
 # ---------------------------------------------------------------------------
-# Whole experiments: trials of one kind are stacked and run one after the other
-# (lax.map). Not vmapped: a vmapped cond runs both branches, and the filter's steps
-# over the relative delay (lqg.filter_covariance) would then all run for every member.
+# Whole experiments: trials of one kind are stacked; their estimators run one after the
+# other (lax.map), their closed loops together (vmap). The estimator is not vmapped: a
+# vmapped cond runs both branches, and the filter's steps over the relative delay
+# (lqg.filter_covariance) would then all run for every member.
 
 
 class TrialGroup(eqx.Module):
@@ -588,8 +631,8 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
-        pred = jax.lax.map(lambda a: _loop(*a[:3], g.kind, Ts, h_spectra=a[3]),
-                           (p, g.cond, g.sig, h))
+        est = jax.lax.map(lambda a: _estimator(*a, g.kind, Ts), (p, g.cond, g.sig))
+        pred = jax.vmap(lambda *a: _closed_loop(*a[:2], g.kind, Ts, *a[2:]))(p, g.sig, h, est)
         for i, name in enumerate(g.names):
             out[name] = jax.tree.map(operator.itemgetter(i), pred)
     return out

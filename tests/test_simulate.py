@@ -25,7 +25,7 @@ from helpers import (
 )
 
 from jaxdriver import simulate
-from jaxdriver.experiment import TABLE5
+from jaxdriver.experiment import TABLE5, TRIALS, Experiment, TrialData
 from jaxdriver.lqg import DriverGains
 from jaxdriver.plant import Sizes
 from jaxdriver.simulate import (
@@ -116,6 +116,24 @@ def test_vmap_equals_loop():
         assert np.abs(np.asarray(batched.delta[i]) - one.delta).max() <= 1e-8 * (
             np.abs(np.asarray(one.delta)).max() + 1e-300)
     assert bool(np.all(batched.ok))
+
+
+def test_grouped_experiment_equals_trial_by_trial():
+    """predict_experiment runs a group's estimators one after the other and its closed
+    loops vmapped: the same predictions as trial by trial, on a group of two trials with
+    target of two vehicles (each with its own parameters and command response)."""
+    names = ("A1", "A8")
+    exp = Experiment(TS, {n: TrialData(TRIALS[n], **{k: forcing(n, N)[k] for k in
+                                                     ("f_t", "f_v", "f_v_dot", "f_w")})
+                          for n in names})
+    prepared = simulate.prepare(exp)
+    assert [g.names for g in prepared.groups] == [names]
+    preds = jax.jit(simulate.predict_experiment)(
+        simulate.params_by_vehicle(OTHER, prepared.vehicles), prepared)
+    for n in names:
+        one = predict_jit(*setup(n, N, OTHER), TS)
+        assert bool(preds[n].ok) and bool(one.ok)
+        assert rel(preds[n].delta, np.asarray(one.delta)) < 1e-12, n
 
 
 @pytest.mark.parametrize("batch_size", [1, 2])
