@@ -631,11 +631,17 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
-        est = jax.lax.map(lambda a: _estimator(*a, g.kind, Ts), (p, g.cond, g.sig))
-        pred = jax.vmap(lambda *a: _closed_loop(*a[:2], g.kind, Ts, *a[2:]))(p, g.sig, h, est)
+        est = jax.lax.map(functools.partial(_estimator_of, kind=g.kind, Ts=Ts),
+                          (p, g.cond, g.sig))
+        pred = jax.vmap(functools.partial(_closed_loop, kind=g.kind, Ts=Ts))(
+            p, g.sig, h_spectra=h, est=est)
         for i, name in enumerate(g.names):
             out[name] = jax.tree.map(operator.itemgetter(i), pred)
     return out
+
+
+def _estimator_of(args, kind: TrialKind, Ts: float) -> _Estimator:
+    return _estimator(*args, kind, Ts)
 
 
 def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
