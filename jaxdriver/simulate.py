@@ -299,21 +299,14 @@ def command_response(cond: Conditions, w_nm, z_nm, N: int, L: int, Ts: float):
 class _Estimator(NamedTuple):
     """The driver's side of a trial's closed loop, as sequences (``_estimator``)."""
 
+    p: DriverParams  # the parameters, guarded
+    F0: jnp.ndarray | None  # (N + n_prev - 1,) the shifted target ft~; None without one
     R: jnp.ndarray  # (N, 5 or 7) Markov sequences of the estimator's columns
     anticausal: jnp.ndarray  # (n_prev - 1,) the look-ahead filter's anticausal taps
     kappa: jnp.ndarray  # (d_max,) the commands in flight
     D: jnp.ndarray  # base delay in samples
     q_v: jnp.ndarray  # (N,) measurement noise's effect on the command (0 without noise)
     ok: jnp.ndarray  # parameters admitted and Riccati solves converged
-
-
-def _target(p: DriverParams, sig: TrialSignals, kind: TrialKind, Ts: float):
-    """``ft~(i)``, ``i = 0 .. N + n_prev - 2``, the shifted target (None without one);
-    ``p`` guarded."""
-    if not kind.has_target:
-        return None
-    _, T_t = effective_preview(kind.uses_preview, p)
-    return fractional_delay(sig.f_t, T_t / Ts, sig.f_t.shape[0] + kind.sizes.n_prev - 1)
 
 
 def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
@@ -325,7 +318,10 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
     sizes = kind.sizes
     p, admitted = guard(p, kind, Ts)
     S = sizes.n_prev - 1
-    F0 = _target(p, sig, kind, Ts)
+    F0 = None
+    if kind.has_target:
+        _, T_t = effective_preview(kind.uses_preview, p)
+        F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
 
     # The estimator on the shortest lag line that holds the relative delay; its core
     # covariance does not depend on the line, so it is solved once, outside.
@@ -369,11 +365,11 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
     index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
     R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(
         index, [functools.partial(responses, kb) for kb in kinds])
-    return _Estimator(R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
+    return _Estimator(p, F0, R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
 
 
-def _closed_loop(p: DriverParams, sig: TrialSignals, kind: TrialKind, Ts: float, h_spectra,
-                 est: _Estimator, process=None) -> Prediction:
+def _closed_loop(sig: TrialSignals, kind: TrialKind, Ts: float, h_spectra, est: _Estimator,
+                 process=None) -> Prediction:
     """The closed loop's convolutions and the command's series quotient, given the
     estimator's sequences: transforms and elementwise work only, no control flow, so a
     group's trials run it vmapped (each transform then takes the group's sequences in
@@ -385,10 +381,8 @@ def _closed_loop(p: DriverParams, sig: TrialSignals, kind: TrialKind, Ts: float,
     if sig.free.shape[-1] != L // 2 + 1:
         raise ValueError("the trial signals were prepared for another trial kind "
                          "(trial_signals(cond, kind, ...) with this kind)")
-    p, _ = guard(p, kind, Ts)
     S = sizes.n_prev - 1
-    F0 = _target(p, sig, kind, Ts)
-    R, anticausal, kappa = est.R, est.anticausal, est.kappa
+    p, F0, R, anticausal, kappa = est.p, est.F0, est.R, est.anticausal, est.kappa
 
     # Spectra of integer delays, z^-i on the transform's grid: gathers from the L-th
     # roots of unity, the exponent reduced mod L in integers (an exp per call costs
@@ -458,7 +452,7 @@ def _loop(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
     est = _estimator(p, cond, sig, kind, Ts, measurement)
     N = sig.f_t.shape[0]
     h_spectra = command_response(cond, p.w_nm, p.z_nm, N, fft_length(N, kind), Ts)
-    return _closed_loop(p, sig, kind, Ts, h_spectra, est, process)
+    return _closed_loop(sig, kind, Ts, h_spectra, est, process)
 
 
 def predict(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
@@ -631,17 +625,12 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
-        est = jax.lax.map(functools.partial(_estimator_of, kind=g.kind, Ts=Ts),
-                          (p, g.cond, g.sig))
+        est = jax.lax.map(lambda a, kind=g.kind: _estimator(*a, kind, Ts), (p, g.cond, g.sig))
         pred = jax.vmap(functools.partial(_closed_loop, kind=g.kind, Ts=Ts))(
-            p, g.sig, h_spectra=h, est=est)
+            g.sig, h_spectra=h, est=est)
         for i, name in enumerate(g.names):
             out[name] = jax.tree.map(operator.itemgetter(i), pred)
     return out
-
-
-def _estimator_of(args, kind: TrialKind, Ts: float) -> _Estimator:
-    return _estimator(*args, kind, Ts)
 
 
 def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
