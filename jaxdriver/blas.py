@@ -12,6 +12,12 @@ and the GIL must be free while a computation runs (it is while JAX waits for res
 Elsewhere (other backends, other dtypes, small products, ``JAXDRIVER_BLAS=0``) it is
 ``jnp.matmul``.
 Gradients by ``custom_vjp`` (reverse mode; no forward mode).
+Measured and not taken: the inverses and solves through LAPACK the same way (``dgetrf``
+and ``dgetri`` from ``scipy.linalg.cython_lapack``; a solve as the inverse times the
+right-hand sides). On a diagonally dominant matrix of 123 x 123 that inverse took 0.73
+ms against XLA's 1.45, but on the doubling's own matrices 1.1 against 1.2-1.4 ms (the
+LU's pivoting is the cost, in LAPACK as in XLA), and a population of 20 over the 14
+trials was no faster (best 294 against 285 ms per member, median 311 against 308).
 """
 
 from __future__ import annotations
