@@ -200,7 +200,9 @@ def core_covariance(model: DriverModel, sizes: Sizes):
 # size, and the register is sized for the longest preview in the bounds. Entries beyond
 # the measured points are unmeasured predictions of the target and follow from the
 # shorter register exactly (``_core_filter``); each member takes the shortest that holds
-# its points. Under vmap every branch runs.
+# its points. Under vmap every branch runs. Eight measured best: in a population of 20
+# over the 14 trials (both devices, alternated), 16 took 294 against 270 ms per member at
+# best and 37 s more to compile, 4 took 317 against 291 ms.
 REGISTER_BUCKETS = 8
 MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
 
