@@ -202,7 +202,8 @@ def core_covariance(model: DriverModel, sizes: Sizes):
 # shorter register exactly (``_core_filter``); each member takes the shortest that holds
 # its points. Under vmap every branch runs. Eight measured best: in a population of 20
 # over the 14 trials (both devices, alternated), 16 took 294 against 270 ms per member at
-# best and 37 s more to compile, 4 took 317 against 291 ms.
+# best (the same program against itself: 274 against 284) and 37 s more to compile, 4
+# took 317 against 291 ms.
 REGISTER_BUCKETS = 8
 MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
 
