@@ -222,7 +222,12 @@ def register_buckets(sizes: Sizes) -> tuple[int, ...]:
 def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
     """``(A, G, L)`` of the core DARE ``X = A' X (I + G X)^-1 A + L L'`` with the
     register cut after ``nb`` entries (the target filter then feeds entry ``nb - 1``):
-    ``A = Phi'``, ``G = H' R^-1 H`` on the aligned rows, ``L L' = Gam Qn Gam'``."""
+    ``A = Phi'``, ``G = H' R^-1 H`` on the aligned rows, ``L L' = Gam Qn Gam'``.
+    Measured and not taken: on a trial without lateral and yaw forcing (A1, A2, A8, A9)
+    their 12 filter states carry no uncertainty and could leave this DARE (A2, register
+    cut at 93: 36.6 -> 26.9 ms, the same solution to 8e-13), but the trials would then
+    need their own groups (or this switch twice the branches), about doubling the
+    estimator's compile for ~3 % of a member."""
     core = core_states(sizes)
     n_keep = core.size - sizes.n_reg + nb  # plant and lag-1 copies (30), then nb entries
     kept = core[:n_keep]

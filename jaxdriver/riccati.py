@@ -201,7 +201,9 @@ def _sda(A, G, H, L=None, rank: int | None = None):
     k0 = 0
     if L is not None:
         # The first steps with H of low rank (its factor L), while the factor stays
-        # narrower than ~2n/3 (each step doubles it); dense from there on.
+        # narrower than ~2n/3 (each step doubles it); dense from there on. (One or two
+        # factored steps more, to factors of 128 and 256 columns, were slower on the
+        # preview core: n = 123, 37.7 -> 40.5 ms; n = 139, 54.1 -> 58.0 and 72.2 ms.)
         while 3 * L.shape[1] <= 2 * n:
             A, G, L = _sda_factored_step(A, G, L)
             k0 += 1
