@@ -17,11 +17,10 @@ and ``dgetri`` from ``scipy.linalg.cython_lapack``; a solve as the inverse times
 right-hand sides). On a diagonally dominant matrix of 123 x 123 that inverse took 0.73
 ms against XLA's 1.45, but on the doubling's own matrices 1.1 against 1.2-1.4 ms (the
 LU's pivoting is the cost, in LAPACK as in XLA), and a population of 20 over the 14
-trials was no faster (best 294 against 285 ms per member, median 311 against 308).
-Measured and not taken: one handler per product shape, reading the call frame by
-offsets: ~17 microseconds a call either way (a 4 x 4 product in a loop), the cost being
-ctypes' callback and XLA's dispatch rather than the frame's reading; a 14-trial
-prediction makes ~750 calls.
+trials was no faster (best 294 against 285 ms per member, median 311 against 308). Nor
+one handler per product shape, reading the call frame by offsets: ~17 microseconds a
+call either way (a 4 x 4 product in a loop), the cost being ctypes' callback and XLA's
+dispatch rather than the frame's reading; a 14-trial prediction makes ~750 calls.
 """
 
 from __future__ import annotations
