@@ -709,9 +709,10 @@ def map_population(fn, params, *args, batch_size: int = 1):
     register and lag line, and one doubling path for all; exact to 1e-12), so that
     each switch and cond ran one branch: still no faster. Population of 16 on both
     devices, the 14 trials, best of five runs in one process: 112.8 ms per member one
-    at a time, 115.1 in pairs; in another, best of four, 113.8 against 125.7 in fours. Four devices on the two cores
-    instead of two: no clear difference (five alternated pairs of processes, best per
-    member 108-206 ms against 131-200; the machine drifted 2x meanwhile).
+    at a time, 115.1 in pairs; in another, best of four, 113.8 against 125.7 in fours.
+    Four devices on the two cores instead of two: no clear difference (five alternated
+    pairs of processes, best per member 108-206 ms against 131-200; the machine drifted
+    2x meanwhile).
     ``args`` are shared by all members. Pure: jit and grad apply.
     """
     size = jax.tree.leaves(params)[0].shape[0]
