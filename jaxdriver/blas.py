@@ -28,6 +28,7 @@ from __future__ import annotations
 import ctypes as C
 import math
 import os
+import threading
 import warnings
 
 import jax
@@ -94,6 +95,7 @@ _OK = None  # a null XLA_FFI_Error*
 _HANDLER = C.CFUNCTYPE(C.c_void_p, C.POINTER(_CallFrame))
 _keep: list = []  # the ctypes objects XLA holds pointers to
 _state: bool | None = None  # whether the handler is registered and checked (_available)
+_pinned_threads: list[int] = []  # threads whose Python thread state the handler keeps
 
 
 def _capsule_api():
@@ -118,8 +120,19 @@ def _register() -> None:
                         C.c_void_p, i, d, C.c_void_p, i)(
         api.PyCapsule_GetPointer(scipy_dgemm, api.PyCapsule_GetName(scipy_dgemm)))
     one, zero, no = C.c_double(1.0), C.c_double(0.0), b"N"
+    api.PyGILState_Ensure.restype = C.c_int
+    local = threading.local()  # per Python thread state
 
     def handler(frame_ptr):
+        # ctypes gives an XLA worker thread a new Python thread state for each call and
+        # deletes it after, and with it the frame stack (an mmap and munmap of 16 KiB, a
+        # TLB shootdown of every core): one more reference to it keeps it for the
+        # thread's life. A population of 16 on both devices, three alternated pairs of
+        # processes: 77-86 -> 63-74 ms a member (system time 12 % -> 2 % of the CPU's).
+        if not hasattr(local, "pinned"):
+            api.PyGILState_Ensure()  # never released, on purpose
+            local.pinned = True
+            _pinned_threads.append(threading.get_ident())
         frame = frame_ptr.contents
         ext = frame.extension_start
         if ext:  # XLA asks which FFI version the handler speaks

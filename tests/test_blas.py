@@ -5,6 +5,7 @@ fall-back to XLA."""
 import os
 import subprocess
 import sys
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -74,3 +75,24 @@ def test_switched_off_products_stay_in_xla():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
     assert out == ["False", "60.0"]
+
+
+def test_worker_threads_keep_their_python_thread_state():
+    # Each product from an XLA worker thread runs the handler in Python. Its thread
+    # state must outlive the call (else every call creates and deletes one, with an
+    # mmap of its frame stack): the handler pins it once per thread.
+    from jaxdriver import blas
+
+    a = RNG.standard_normal((4, 60, 60)) / 60
+
+    def chain(x):
+        return jax.lax.fori_loop(0, 50, lambda _, y: matmul(y, x), x)
+
+    f = jax.jit(lambda q: map_population(chain, q))
+    for _ in range(4):
+        got = f(a)  # 4 x 4 members x 50 = 800 handler calls
+    np.testing.assert_allclose(got[1], np.linalg.matrix_power(a[1], 51), rtol=1e-10,
+                               atol=1e-14)
+    pinned = blas._pinned_threads
+    assert any(t != threading.main_thread().ident for t in pinned)  # workers ran it
+    assert len(pinned) == len(set(pinned)) <= 16  # once per thread, not once per call
