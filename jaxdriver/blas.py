@@ -21,6 +21,13 @@ trials was no faster (best 294 against 285 ms per member, median 311 against 308
 one handler per product shape, reading the call frame by offsets: ~17 microseconds a
 call either way (a 4 x 4 product in a loop), the cost being ctypes' callback and XLA's
 dispatch rather than the frame's reading; a 14-trial prediction makes ~750 calls.
+From an XLA worker thread each call also cost a Python thread state, which ctypes made
+and deleted around it (with an mmap and munmap of its 16 KiB frame stack): the handler
+now keeps one per thread. With that, on an AMD EPYC machine (2026-12-20), XLA's own
+product ran about as fast as this one on both devices (123 x 123 times 123 x 170 in a
+loop: 127 against 135 microseconds a pair), and a population of 16 with
+``JAXDRIVER_BLAS=0`` took the same time (four alternated pairs of processes: 65-78
+against 64-85 ms a member): the gap above depends on the machine.
 """
 
 from __future__ import annotations
