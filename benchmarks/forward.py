@@ -14,7 +14,8 @@ with the Table 5 parameters, side by side in one run:
       bounds on the delays and the preview time.
 
 Each timing is the best of three runs, the baseline's as well as jaxdriver's (every
-run of (a), (c) and (d) is in the JSON). Prints a table and writes
+run of (a), (c) and (d) is in the JSON); the runs of (a) and (c) alternate, so that
+the machine's drift over the minutes of a run (1.5x and more, here) moves both alike. Prints a table and writes
 benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
 
@@ -130,11 +131,12 @@ def baseline(exp):
     return out
 
 
-def baseline_in_child(exp):
-    """Run `baseline` in a fresh process with OpenBLAS's default threading."""
+def baseline_in_child(exp, repeat=REPEAT):
+    """Run `baseline` ``repeat`` times in a fresh process with OpenBLAS's default
+    threading, after one untimed trial (the first run in a process was the slowest)."""
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "in.npz"
-        np.savez(data, Ts=exp.Ts, **{f"{n}:{k}": getattr(t, k)
+        np.savez(data, Ts=exp.Ts, repeat=repeat, **{f"{n}:{k}": getattr(t, k)
                                      for n, t in exp.trials.items() for k in SIGNALS})
         env = dict(os.environ)
         env["OPENBLAS_NUM_THREADS"] = _USER_OPENBLAS or str(os.cpu_count() or 1)
@@ -149,7 +151,10 @@ def _baseline_child(tmp):
     names = sorted({k.split(":")[0] for k in data.files if ":" in k}, key=lambda n: int(n[1:]))
     trials = {n: TrialData(TRIALS[n], **{k: data[f"{n}:{k}"] for k in SIGNALS})
               for n in names}
-    _, out, seconds = timed(lambda: baseline(Experiment(float(data["Ts"]), trials)))
+    first = next(iter(trials))
+    baseline(Experiment(float(data["Ts"]), {first: trials[first]}))  # warm-up, untimed
+    _, out, seconds = timed(lambda: baseline(Experiment(float(data["Ts"]), trials)),
+                            int(data["repeat"]))
     np.savez(Path(tmp) / "out.npz", seconds=seconds, **out)
 
 
@@ -169,29 +174,33 @@ def main():
     print(f"14 trials x {duration:g} s at Ts={Ts}; population {pop_size}; "
           f"{jax.device_count()} JAX device(s)", flush=True)
 
-    # (a) baseline
-    runs_a, ref_delta = baseline_in_child(exp)
-    t_a = min(runs_a)
-    print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
-
     prepared = prepare(exp)
     single = params_by_vehicle(TABLE5, prepared.vehicles)
     f_b = jax.jit(predict_experiment)
     t0 = time.perf_counter()
     jax.block_until_ready(f_b(single, prepared))
     compile_b = time.perf_counter() - t0
+    pop = population(pop_size)
+    f_c = jax.jit(lambda q, e: predict_population(q, e, batch_size=args.batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_c(pop, prepared))
+    compile_c = time.perf_counter() - t0
+
+    # (a) and (c), alternated run by run.
+    runs_a, runs_c = [], []
+    for _ in range(REPEAT):
+        seconds, ref_delta = baseline_in_child(exp, repeat=1)
+        runs_a += seconds
+        runs_c.append(timed(lambda: f_c(pop, prepared), repeat=1)[0])
+    t_a, t_c = min(runs_a), min(runs_c)
+    print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
+
     t_b, out_b, _ = timed(lambda: f_b(single, prepared))
     err = max(np.abs(np.asarray(out_b[n].delta) - ref_delta[n]).max() / np.abs(ref_delta[n]).max()
               for n in exp.trials)
     print(f"(b) jaxdriver single: {t_b:.3f} s (compile {compile_b:.1f} s); max rel. diff to "
           f"baseline {err:.1e}", flush=True)
 
-    pop = population(pop_size)
-    f_c = jax.jit(lambda q, e: predict_population(q, e, batch_size=args.batch))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f_c(pop, prepared))
-    compile_c = time.perf_counter() - t0
-    t_c, _, runs_c = timed(lambda: f_c(pop, prepared))
     print(f"(c) population: {t_c:.2f} s total (best of {_runs(runs_c)}), "
           f"{t_c / pop_size * 1e3:.1f} ms per member", flush=True)
 
@@ -249,6 +258,7 @@ def main():
                    "machine": platform.processor() or platform.machine(),
                    "jax": jax.__version__},
         "repeat": REPEAT,
+        "a_c_alternated": True,
         "a_scipy_baseline_s": t_a,
         "a_runs_s": runs_a,
         "b_single_s": t_b,
