@@ -15,8 +15,8 @@ with the Table 5 parameters, side by side in one run:
 
 Each timing is the best of three runs, the baseline's as well as jaxdriver's (every
 run of (a), (c) and (d) is in the JSON); the runs of (a) and (c) alternate, so that
-the machine's drift over the minutes of a run (1.5x and more, here) moves both alike. Prints a table and writes
-benchmarks/results/forward.json. ``--quick`` shortens the
+the machine's drift over the minutes of a run (1.5x and more, here) moves both alike.
+Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
 
 The baseline runs in a child process with OpenBLAS's default threads (both cores for
@@ -131,19 +131,20 @@ def baseline(exp):
     return out
 
 
-def baseline_in_child(exp, repeat=REPEAT):
-    """Run `baseline` ``repeat`` times in a fresh process with OpenBLAS's default
-    threading, after one untimed trial (the first run in a process was the slowest)."""
+def baseline_in_child(exp):
+    """One timed run of `baseline` in a fresh process with OpenBLAS's default threading,
+    after one untimed trial (the first run in a process was the slowest); returns
+    ``(seconds, {trial: delta})``."""
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "in.npz"
-        np.savez(data, Ts=exp.Ts, repeat=repeat, **{f"{n}:{k}": getattr(t, k)
+        np.savez(data, Ts=exp.Ts, **{f"{n}:{k}": getattr(t, k)
                                      for n, t in exp.trials.items() for k in SIGNALS})
         env = dict(os.environ)
         env["OPENBLAS_NUM_THREADS"] = _USER_OPENBLAS or str(os.cpu_count() or 1)
         subprocess.run([sys.executable, __file__, "--baseline-child", tmp], env=env,
                        check=True)
         res = np.load(Path(tmp) / "out.npz")
-        return [float(s) for s in res["seconds"]], {n: res[n] for n in exp.trials}
+        return float(res["seconds"]), {n: res[n] for n in exp.trials}
 
 
 def _baseline_child(tmp):
@@ -153,8 +154,7 @@ def _baseline_child(tmp):
               for n in names}
     first = next(iter(trials))
     baseline(Experiment(float(data["Ts"]), {first: trials[first]}))  # warm-up, untimed
-    _, out, seconds = timed(lambda: baseline(Experiment(float(data["Ts"]), trials)),
-                            int(data["repeat"]))
+    seconds, out, _ = timed(lambda: baseline(Experiment(float(data["Ts"]), trials)), 1)
     np.savez(Path(tmp) / "out.npz", seconds=seconds, **out)
 
 
@@ -189,8 +189,8 @@ def main():
     # (a) and (c), alternated run by run.
     runs_a, runs_c = [], []
     for _ in range(REPEAT):
-        seconds, ref_delta = baseline_in_child(exp, repeat=1)
-        runs_a += seconds
+        seconds, ref_delta = baseline_in_child(exp)
+        runs_a.append(seconds)
         runs_c.append(timed(lambda: f_c(pop, prepared), repeat=1)[0])
     t_a, t_c = min(runs_a), min(runs_c)
     print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
