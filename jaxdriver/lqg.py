@@ -117,7 +117,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     time: where that channel is the more delayed one it stands still after the first
     step (it is independent of the rest but for the visual measurements).
     The core DARE itself holds the register only up to the last measured preview point
-    (``register_buckets``, ``_core_filter``): the entries beyond are the target
+    (``register_buckets``, ``core_filter``): the entries beyond are the target
     filter's predictions, added exactly afterwards. ``core_cov``, where given, is that
     covariance with its flag (``core_covariance``): it does not depend on the lag line's
     length, so models that differ only there share it.
@@ -193,13 +193,13 @@ def core_covariance(model: DriverModel, sizes: Sizes):
     a lax.map'ed member runs only its own branch."""
     buckets = register_buckets(sizes)
     index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
-    return jax.lax.switch(index, [partial(_core_filter, model, sizes, b) for b in buckets])
+    return jax.lax.switch(index, [partial(core_filter, model, sizes, b) for b in buckets])
 
 
 # Register lengths of the core DARE on preview trials: its cost is cubic in the core
 # size, and the register is sized for the longest preview in the bounds. Entries beyond
 # the measured points are unmeasured predictions of the target and follow from the
-# shorter register exactly (``_core_filter``); each member takes the shortest that holds
+# shorter register exactly (``core_filter``); each member takes the shortest that holds
 # its points. Under vmap every branch runs. Eight measured best: in a population of 20
 # over the 14 trials (both devices, alternated), 16 took 294 against 270 ms per member at
 # best (the same program against itself: 274 against 284) and 37 s more to compile, 4
@@ -208,15 +208,15 @@ REGISTER_BUCKETS = 8
 MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
 
 
-def register_buckets(sizes: Sizes) -> tuple[int, ...]:
-    """The register lengths ``filter_covariance`` chooses from, shortest first. The
-    longest holds every preview point the sizes allow (the whole register may be
-    longer, for the LQR's lag)."""
+def register_buckets(sizes: Sizes, count: int = REGISTER_BUCKETS) -> tuple[int, ...]:
+    """The register lengths ``filter_covariance`` chooses from, shortest first: ``count``
+    of them, evenly spaced (a count that divides ``REGISTER_BUCKETS`` gives a subset of
+    these). The longest holds every preview point the sizes allow (the whole register
+    may be longer, for the LQR's lag)."""
     top = min(sizes.n_reg, sizes.n_prev + 1)
     if top < MIN_BUCKET_REGISTER:
         return (top,)
-    return tuple(sorted({math.ceil(top * i / REGISTER_BUCKETS)
-                         for i in range(1, REGISTER_BUCKETS + 1)}))
+    return tuple(sorted({math.ceil(top * i / count) for i in range(1, count + 1)}))
 
 
 def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
@@ -241,24 +241,31 @@ def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
     return Phi.T, G, L
 
 
-def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
+def core_filter(model: DriverModel, sizes: Sizes, nb: int, nr: int | None = None):
     """Filtered covariance on the core state from a DARE whose register holds only its
-    first ``nb`` entries (all the measured ones), and its ``ok`` flag.
-
-    With the register cut at ``nb`` its newest entry is fed by the target filter, which
-    then runs ``s = n_reg - nb`` steps behind the whole register's. The entries beyond,
-    and the whole register's filter state, are that state propagated ``k`` steps,
-    ``C F^k x + sum_i C F^(k-1-i) b w_i``, with target noises ``w_i`` that no
-    measurement has seen: ``Pi = T Pi_nb T' + q Psi Psi'``."""
-    core = core_states(sizes)
-    nr = sizes.n_reg
+    first ``nb`` entries (all the measured ones), and its ``ok`` flag; the register then
+    extended to ``nr`` entries (``extend_register``; default the whole, ``sizes.n_reg``)."""
     A, G, L = core_dare_inputs(model, sizes, nb)
     n_keep = A.shape[0]
     sol = solve_dare_factored(A, G, L)
     Pi = jnp.linalg.solve(jnp.eye(n_keep) + sol.X @ G, sol.X)  # filtered at t - 1 - r
     Pi = 0.5 * (Pi + Pi.T)
+    return extend_register(model, Pi, nb, sizes.n_reg if nr is None else nr), sol.ok
+
+
+def extend_register(model: DriverModel, Pi, nb: int, nr: int):
+    """``Pi`` on the core state with the register cut at ``nb`` entries, extended to
+    ``nr >= nb`` entries.
+
+    With the register cut at ``nb`` its newest entry is fed by the target filter, which
+    then runs ``s = nr - nb`` steps behind the longer register's. The entries beyond,
+    and the longer register's filter state, are that state propagated ``k`` steps,
+    ``C F^k x + sum_i C F^(k-1-i) b w_i``, with target noises ``w_i`` that no
+    measurement has seen: ``Pi_nr = T Pi T' + q Psi Psi'``."""
     if nb == nr:
-        return Pi, sol.ok
+        return Pi
+    n_keep = Pi.shape[0]
+    n_out = n_keep + nr - nb
     s = nr - nb
     F, b, c = model.Phi[FT, FT], model.Gam[FT, 3], jnp.asarray(TARGET_FILTER.C)
 
@@ -269,15 +276,15 @@ def _core_filter(model: DriverModel, sizes: Sizes, nb: int):
     h = c @ Fs @ b  # h[m] = c F^m b
     k = np.arange(s)
     lag = k[:, None] - 1 - k[None, :]  # entry nb + k, noise i: c F^(k-1-i) b for i < k
-    T = jnp.zeros((core.size, n_keep)).at[np.arange(n_keep), np.arange(n_keep)].set(1.0)
+    T = jnp.zeros((n_out, n_keep)).at[np.arange(n_keep), np.arange(n_keep)].set(1.0)
     ft = np.arange(FT.start, FT.stop)
     T = T.at[ft].set(0.0).at[np.ix_(ft, ft)].set(Fs_last)
     T = T.at[np.ix_(n_keep + k, ft)].set(c @ Fs)
-    Psi = jnp.zeros((core.size, s))
+    Psi = jnp.zeros((n_out, s))
     Psi = Psi.at[n_keep:].set(jnp.where(lag >= 0, h[np.clip(lag, 0, s - 1)], 0.0))
     Psi = Psi.at[ft].set((Fs[::-1] @ b).T)  # F^(s-1-i) b
     q = model.Qn[3, 3]
-    return mm(mm(T, Pi), T.T) + q * mm(Psi, Psi.T), sol.ok
+    return mm(mm(T, Pi), T.T) + q * mm(Psi, Psi.T)
 
 
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> DriverGains:

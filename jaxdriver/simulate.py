@@ -60,9 +60,17 @@ from jaxdriver.experiment import (
     params_for_vehicle,
 )
 from jaxdriver.forcing import generate_forcing
-from jaxdriver.lqg import DriverGains, core_covariance, driver_gains
+from jaxdriver.lqg import (
+    DriverGains,
+    core_filter,
+    driver_gains,
+    extend_register,
+    register_buckets,
+)
 from jaxdriver.plant import (
+    N_PLANT,
     Conditions,
+    Sizes,
     TrialKind,
     driver_model,
     effective_preview,
@@ -283,6 +291,28 @@ def lag_buckets(sizes) -> tuple[int, ...]:
     return tuple(sorted({b for b in LAG_BUCKETS if b < sizes.n_long} | {sizes.n_long}))
 
 
+# Register lengths the estimator's responses are computed at (on the shortest lag
+# line): a member takes the shortest that holds its preview points, and its whole
+# estimator then runs on the shorter state (the preview kind's 170 states with the
+# short lag line, 140 with the register cut at 93), not only its core DARE. Every
+# other one of the core DARE's lengths (``lqg.register_buckets``): each costs a compile
+# of the estimator's responses.
+RESPONSE_REGISTERS = 4
+
+
+def register_sizes(sizes: Sizes) -> tuple[tuple[int, Sizes], ...]:
+    """``(nb, sizes_nb)`` for each register length ``nb`` the responses run at, shortest
+    first, the whole last: the sizes of a model whose preview rows and register end
+    there (rows and entries beyond a member's measured points change nothing, MODEL.md
+    §7)."""
+    buckets = register_buckets(sizes, RESPONSE_REGISTERS)
+    if len(buckets) == 1:
+        return ((buckets[0], sizes),)
+    return tuple((nb, dataclasses.replace(sizes, n_prev=min(sizes.n_prev, nb - 1),
+                                          n_reg=max(nb, sizes.n_long + 2)))
+                 for nb in buckets[:-1]) + ((buckets[-1], sizes),)
+
+
 def command_response(cond: Conditions, w_nm, z_nm, N: int, L: int, Ts: float):
     """Spectra (length-``L`` transforms) of the world's responses ``[y, psi, a_ve, w_ve,
     delta]`` to a command impulse, over ``N`` samples: outputs at ``t >= 1`` are ``C
@@ -312,8 +342,8 @@ class _Estimator(NamedTuple):
 def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: TrialKind,
                Ts: float, measurement=None) -> _Estimator:
     """Gains and Markov sequences of one trial: the Riccati solves and the matrix
-    work, with control flow (a lag-line switch, while loops), so members and trials run
-    it one at a time (lax.map)."""
+    work, with control flow (register and lag-line switches, while loops), so members
+    and trials run it one at a time (lax.map)."""
     N = sig.f_t.shape[0]
     sizes = kind.sizes
     p, admitted = guard(p, kind, Ts)
@@ -323,19 +353,16 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
         _, T_t = effective_preview(kind.uses_preview, p)
         F0 = fractional_delay(sig.f_t, T_t / Ts, N + S)  # ft~(i), i = 0 .. N+S-1
 
-    # The estimator on the shortest lag line that holds the relative delay; its core
-    # covariance does not depend on the line, so it is solved once, outside.
-    lengths = lag_buckets(sizes)
-    kinds = [dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=b))
-             for b in lengths]
-    model = driver_model(p, cond, kinds[0], Ts)
-    core_cov = core_covariance(model, kinds[0].sizes)
-
-    def responses(kind_b):
+    # The estimator on the shortest register that holds the member's preview points
+    # (with the shortest lag line), else on the shortest lag line that holds its
+    # relative delay (with the whole register). The core covariance does not depend on
+    # either: it is solved once, at its own register length (lqg.register_buckets),
+    # and extended to the register the responses run at.
+    def responses(kind_b, core_cov):
         model_b = driver_model(p, cond, kind_b, Ts)
         gains = driver_gains(model_b, p.q_delta, kind_b.sizes, core_cov)
         M = gains.M
-        n_prev = sizes.n_prev
+        n_prev = kind_b.sizes.n_prev
         dist = model_b.dist
         cols = [
             -M[:, :n_prev].sum(1),  # y, through every preview point
@@ -349,22 +376,56 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
         if F0 is not None:
             b = max(markov_block(N, len(cols) + 2), 1 << (n_prev - 1).bit_length())
             doubled = _doubling(gains.kappa0[None], gains.A_bar, b)
-            w0, x_corr, anticausal = _target_terms(gains, kind_b, F0, doubled)
+            w0, x_corr, taps = _target_terms(gains, kind_b, F0, doubled)
             cols += [w0, x_corr]
+            # Taps for s = S .. 1; beyond this register's points they are zero.
+            anticausal = jnp.concatenate([jnp.zeros(S - taps.shape[0]), taps])
         R = markov_sequence(gains.kappa0[None], gains.A_bar, jnp.stack(cols, axis=1), N,
                             doubled)[:, 0]
         q_v = jnp.zeros(N)
         if measurement is not None:  # measurement noise enters at the measurement time
+            seen = jnp.concatenate([measurement[:, :n_prev],
+                                    measurement[:, sizes.n_prev:]], axis=1)
+
             def kf(x, mv):
                 x = gains.A_bar @ x + mv
                 return x, gains.kappa0 @ x
 
-            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), mm(measurement, M.T))
+            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), mm(seen, M.T))
         return R, anticausal, gains.kappa, gains.ok, q_v
 
-    index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
-    R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(
-        index, [functools.partial(responses, kb) for kb in kinds])
+    lengths = lag_buckets(sizes)
+    registers = register_sizes(sizes)
+    kind0 = dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=lengths[0]))
+    model = driver_model(p, cond, kind0, Ts)
+    short_lag = model.rel_lag <= lengths[0]
+    last = len(registers) - 1
+
+    def core_cov(nb):
+        """The core covariance at register length ``nb``, extended to the register the
+        responses run at, in that one's slot (the others zero)."""
+        Pi, ok = core_filter(model, kind0.sizes, nb, nb)
+        at = next(i for i, (n, _) in enumerate(registers) if n >= nb)
+        slot = lambda i: extend_register(model, Pi, nb, registers[i][1].n_reg)
+        slots = [jnp.zeros((N_PLANT + 4 + r.n_reg,) * 2) for _, r in registers]
+        if at == last:
+            slots[last] = slot(last)
+        else:
+            slots[at], slots[last] = jax.lax.cond(
+                short_lag, lambda: (slot(at), slots[last]), lambda: (slots[at], slot(last)))
+        return tuple(slots), ok
+
+    buckets = register_buckets(sizes)
+    slots, core_ok = jax.lax.switch(jnp.sum(jnp.asarray(buckets) < model.n_p + 3),
+                                    [functools.partial(core_cov, nb) for nb in buckets])
+    branches = [functools.partial(responses, dataclasses.replace(kind0, sizes=dataclasses.replace(
+        r, n_long=lengths[0])), (slots[i], core_ok)) for i, (_, r) in enumerate(registers)]
+    branches += [functools.partial(responses, dataclasses.replace(kind, sizes=dataclasses.replace(
+        sizes, n_long=b)), (slots[last], core_ok)) for b in lengths[1:]]
+    reg_index = jnp.sum(jnp.asarray([n for n, _ in registers]) < model.n_p + 3)
+    lag_index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
+    index = jnp.where(lag_index == 0, reg_index, last + lag_index)
+    R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(index, branches)
     return _Estimator(p, F0, R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
 
 

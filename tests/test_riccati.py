@@ -12,7 +12,7 @@ from helpers import OTHER, TS, random_params, rel, setup
 from jaxdriver import riccati
 from jaxdriver.experiment import TABLE5
 from jaxdriver.lqg import (
-    _core_filter,
+    core_filter,
     core_dare_inputs,
     driver_gains,
     filter_covariance,
@@ -160,7 +160,7 @@ def test_short_register_filter_equals_the_whole_register():
     p0, cond, _, kind = setup("A7", 10)
     buckets = register_buckets(kind.sizes)
     assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_prev + 1
-    core_filter = jax.jit(_core_filter, static_argnums=(1, 2))  # one compile a length
+    filter_at = jax.jit(core_filter, static_argnums=(1, 2))  # one compile a length
     checked = 0
     for nb in buckets[:-1]:
         for T_p in ((nb - 3 + 0.4) * TS, (nb - 5) * TS):
@@ -168,8 +168,8 @@ def test_short_register_filter_equals_the_whole_register():
                 continue
             model = driver_model(p0.replace(T_p=T_p), cond, kind, TS)
             assert int(model.n_p) + 3 <= nb
-            short, ok_s = core_filter(model, kind.sizes, nb)
-            ref, ok_w = core_filter(model, kind.sizes, kind.sizes.n_reg)
+            short, ok_s = filter_at(model, kind.sizes, nb)
+            ref, ok_w = filter_at(model, kind.sizes, kind.sizes.n_reg)
             assert bool(ok_s) and bool(ok_w)
             assert rel(short, ref) < 1e-11, (nb, T_p)
             checked += 1

@@ -84,7 +84,8 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
     p, cond, sig, kind = setup("A6", N)
     b = simulate.lag_buckets(kind.sizes)[0]
     assert b < kind.sizes.n_long
-    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    # Compiled before the patch (a jitted function traces at its first call).
+    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
     monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
     for lag in (0.0, b, b + 0.5, b + 1, -b - 0.5):  # tau_ve - tau_vi, samples
@@ -92,6 +93,30 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
         a, w = short(q), whole(q)
         assert bool(a.ok) and bool(w.ok)
         assert rel(a.delta, np.asarray(w.delta)) < 1e-12, lag
+
+
+def test_short_register_equals_the_whole_register(monkeypatch):
+    """The estimator on the shortest register that holds the member's preview points
+    (the simulation's response registers) gives the whole register's prediction: at
+    each register's last admissible point (the fractional point on its last entry),
+    just past it, on the grid, and with a relative delay beyond the short lag line
+    (the whole register, its core covariance extended from the short one)."""
+    p, cond, sig, kind = setup("A14", N)
+    registers = [nb for nb, _ in simulate.register_sizes(kind.sizes)]
+    assert len(registers) > 2
+    # Compiled before the patch (a jitted function traces at its first call).
+    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
+    monkeypatch.setattr(simulate, "RESPONSE_REGISTERS", 1)
+    assert len(simulate.register_sizes(kind.sizes)) == 1
+    whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    cases = [dict(T_p=(nb - 3 + 0.4) * TS) for nb in registers[:-1]]
+    cases += [dict(T_p=(nb - 2) * TS) for nb in registers[:-1]]
+    cases += [dict(T_p=0.5, tau_vi=0.1, tau_ve=0.25), dict(T_p=0.5, tau_vi=0.27, tau_ve=0.1)]
+    for case in cases:
+        q = p.replace(**case)
+        a, w = short(q), whole(q)
+        assert bool(a.ok) and bool(w.ok)
+        assert rel(a.delta, np.asarray(w.delta)) < 1e-11, case
 
 
 def test_register_padding_leaves_prediction_unchanged():
