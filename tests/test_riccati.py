@@ -12,8 +12,8 @@ from helpers import OTHER, TS, random_params, rel, setup
 from jaxdriver import riccati
 from jaxdriver.experiment import TABLE5
 from jaxdriver.lqg import (
-    core_filter,
     core_dare_inputs,
+    core_filter,
     driver_gains,
     filter_covariance,
     register_buckets,

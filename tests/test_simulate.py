@@ -109,9 +109,10 @@ def test_short_register_equals_the_whole_register(monkeypatch):
     monkeypatch.setattr(simulate, "RESPONSE_REGISTERS", 1)
     assert len(simulate.register_sizes(kind.sizes)) == 1
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
-    cases = [dict(T_p=(nb - 3 + 0.4) * TS) for nb in registers[:-1]]
-    cases += [dict(T_p=(nb - 2) * TS) for nb in registers[:-1]]
-    cases += [dict(T_p=0.5, tau_vi=0.1, tau_ve=0.25), dict(T_p=0.5, tau_vi=0.27, tau_ve=0.1)]
+    cases = [{"T_p": (nb - 3 + 0.4) * TS} for nb in registers[:-1]]
+    cases += [{"T_p": (nb - 2) * TS} for nb in registers[:-1]]
+    cases += [{"T_p": 0.5, "tau_vi": 0.1, "tau_ve": 0.25},
+              {"T_p": 0.5, "tau_vi": 0.27, "tau_ve": 0.1}]
     for case in cases:
         q = p.replace(**case)
         a, w = short(q), whole(q)
