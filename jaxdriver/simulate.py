@@ -294,9 +294,14 @@ def lag_buckets(sizes) -> tuple[int, ...]:
 # Register lengths the estimator's responses are computed at (on the shortest lag
 # line): a member takes the shortest that holds its preview points, and its whole
 # estimator then runs on the shorter state (the preview kind's 170 states with the
-# short lag line, 140 with the register cut at 93), not only its core DARE. Every
-# other one of the core DARE's lengths (``lqg.register_buckets``): each costs a compile
-# of the estimator's responses.
+# short lag line, 139 with the register cut at 93), not only its core DARE. Every
+# other one of the core DARE's lengths (``lqg.register_buckets``): each costs a
+# compile of the estimator's responses (~10 s). Measured 2026-12-21 (AMD EPYC,
+# alternated processes): A7's estimator alone, one core, best of 30, 31.0 and 33.0 ->
+# 20.7 and 28.2 ms; a population of 16 over the 14 trials on both devices, best of
+# three runs a process, 128.7, 123.4, 120.2 -> 118.3, 100.7, 111.3 ms a member (a slow
+# spell). Every length with both lag lines (16 responses) compiled the 14-trial
+# prediction in 231 s, these four in 189 s, none (the core DARE's alone) in 95 s.
 RESPONSE_REGISTERS = 4
 
 
