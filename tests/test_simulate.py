@@ -84,7 +84,8 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
     p, cond, sig, kind = setup("A6", N)
     b = simulate.lag_buckets(kind.sizes)[0]
     assert b < kind.sizes.n_long
-    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    # Compiled before the patch (a jitted function traces at its first call).
+    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
     monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
     for lag in (0.0, b, b + 0.5, b + 1, -b - 0.5):  # tau_ve - tau_vi, samples
