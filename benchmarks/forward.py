@@ -14,8 +14,9 @@ with the Table 5 parameters, side by side in one run:
       bounds on the delays and the preview time.
 
 Each timing is the best of three runs, the baseline's as well as jaxdriver's (every
-run of (a), (c) and (d) is in the JSON); the runs of (a) and (c) alternate, so that
-the machine's drift over the minutes of a run (1.5x and more, here) moves both alike.
+run of (a), (c) and (d) is in the JSON); the runs of (a), (c) and (d) alternate, so
+that the machine's drift over the minutes of a run (1.5x and more, here) moves all
+three alike.
 Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
 trials and the population for a smoke run.
 
@@ -186,24 +187,6 @@ def main():
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0
 
-    # (a) and (c), alternated run by run.
-    runs_a, runs_c = [], []
-    for _ in range(REPEAT):
-        seconds, ref_delta = baseline_in_child(exp)
-        runs_a.append(seconds)
-        runs_c.append(timed(lambda: f_c(pop, prepared), repeat=1)[0])
-    t_a, t_c = min(runs_a), min(runs_c)
-    print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
-
-    t_b, out_b, _ = timed(lambda: f_b(single, prepared))
-    err = max(np.abs(np.asarray(out_b[n].delta) - ref_delta[n]).max() / np.abs(ref_delta[n]).max()
-              for n in exp.trials)
-    print(f"(b) jaxdriver single: {t_b:.3f} s (compile {compile_b:.1f} s); max rel. diff to "
-          f"baseline {err:.1e}", flush=True)
-
-    print(f"(c) population: {t_c:.2f} s total (best of {_runs(runs_c)}), "
-          f"{t_c / pop_size * 1e3:.1f} ms per member", flush=True)
-
     weights = {n: jnp.asarray(np.random.default_rng(1).normal(size=t.n_samples))
                for n, t in exp.trials.items()}
 
@@ -216,7 +199,25 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
-    t_d, _, runs_d = timed(lambda: f_d(pop))
+
+    # (a), (c) and (d), alternated run by run.
+    runs_a, runs_c, runs_d = [], [], []
+    for _ in range(REPEAT):
+        seconds, ref_delta = baseline_in_child(exp)
+        runs_a.append(seconds)
+        runs_c.append(timed(lambda: f_c(pop, prepared), repeat=1)[0])
+        runs_d.append(timed(lambda: f_d(pop), repeat=1)[0])
+    t_a, t_c, t_d = min(runs_a), min(runs_c), min(runs_d)
+    print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
+
+    t_b, out_b, _ = timed(lambda: f_b(single, prepared))
+    err = max(np.abs(np.asarray(out_b[n].delta) - ref_delta[n]).max() / np.abs(ref_delta[n]).max()
+              for n in exp.trials)
+    print(f"(b) jaxdriver single: {t_b:.3f} s (compile {compile_b:.1f} s); max rel. diff to "
+          f"baseline {err:.1e}", flush=True)
+
+    print(f"(c) population: {t_c:.2f} s total (best of {_runs(runs_c)}), "
+          f"{t_c / pop_size * 1e3:.1f} ms per member", flush=True)
     print(f"(d) value_and_grad: {t_d:.2f} s total (best of {_runs(runs_d)}), "
           f"{t_d / pop_size * 1e3:.1f} ms per member", flush=True)
 
@@ -258,7 +259,7 @@ def main():
                    "machine": platform.processor() or platform.machine(),
                    "jax": jax.__version__},
         "repeat": REPEAT,
-        "a_c_alternated": True,
+        "a_c_d_alternated": True,
         "a_scipy_baseline_s": t_a,
         "a_runs_s": runs_a,
         "b_single_s": t_b,
