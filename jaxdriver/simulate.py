@@ -305,17 +305,20 @@ def lag_buckets(sizes) -> tuple[int, ...]:
 RESPONSE_REGISTERS = 4
 
 
-def register_sizes(sizes: Sizes) -> tuple[tuple[int, Sizes], ...]:
-    """``(nb, sizes_nb)`` for each register length ``nb`` the responses run at, shortest
-    first, the whole last: the sizes of a model whose preview rows and register end
-    there (rows and entries beyond a member's measured points change nothing, MODEL.md
-    §7)."""
-    buckets = register_buckets(sizes, RESPONSE_REGISTERS)
-    if len(buckets) == 1:
-        return ((buckets[0], sizes),)
-    return tuple((nb, dataclasses.replace(sizes, n_prev=min(sizes.n_prev, nb - 1),
-                                          n_reg=max(nb, sizes.n_long + 2)))
-                 for nb in buckets[:-1]) + ((buckets[-1], sizes),)
+def register_sizes(sizes: Sizes, n_long: int) -> tuple[tuple[int, Sizes], ...]:
+    """``(nb, sizes_nb)`` for each register length ``nb`` the responses run at on a lag
+    line of ``n_long`` slots, shortest first: the sizes of a model whose preview rows
+    and register end there (rows and entries beyond a member's measured points change
+    nothing, MODEL.md §7). The register also holds ``ft~(k)`` for the LQR, ``a + 1``
+    entries in with ``a <= n_long`` the visual channel's lag behind base time
+    (``Sizes.for_trial``): on a short lag line a trial without preview needs 14 entries
+    instead of the whole line's 33."""
+    short = dataclasses.replace(sizes, n_long=n_long)
+    if not sizes.n_reg:
+        return ((0, short),)
+    return tuple((nb, dataclasses.replace(short, n_prev=min(sizes.n_prev, nb - 1),
+                                          n_reg=max(nb, n_long + 2)))
+                 for nb in register_buckets(sizes, RESPONSE_REGISTERS))
 
 
 def command_response(cond: Conditions, w_nm, z_nm, N: int, L: int, Ts: float):
@@ -400,36 +403,39 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
         return R, anticausal, gains.kappa, gains.ok, q_v
 
     lengths = lag_buckets(sizes)
-    registers = register_sizes(sizes)
+    registers = register_sizes(sizes, lengths[0])
     kind0 = dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=lengths[0]))
     model = driver_model(p, cond, kind0, Ts)
     short_lag = model.rel_lag <= lengths[0]
-    last = len(registers) - 1
+    # Register length of each response's core covariance: the short lag line's
+    # registers, then the whole register for the longer lag lines (if any).
+    targets = [r.n_reg for _, r in registers] + ([sizes.n_reg] if len(lengths) > 1 else [])
 
     def core_cov(nb):
         """The core covariance at register length ``nb``, extended to the register the
         responses run at, in that one's slot (the others zero)."""
         Pi, ok = core_filter(model, kind0.sizes, nb, nb)
         at = next(i for i, (n, _) in enumerate(registers) if n >= nb)
-        slot = lambda i: extend_register(model, Pi, nb, registers[i][1].n_reg)
-        slots = [jnp.zeros((N_PLANT + 4 + r.n_reg,) * 2) for _, r in registers]
-        if at == last:
-            slots[last] = slot(last)
+        fill = lambda i: extend_register(model, Pi, nb, targets[i])
+        slots = [jnp.zeros((N_PLANT + 4 + n,) * 2) for n in targets]
+        if len(targets) == len(registers):
+            slots[at] = fill(at)
         else:
-            slots[at], slots[last] = jax.lax.cond(
-                short_lag, lambda: (slot(at), slots[last]), lambda: (slots[at], slot(last)))
+            long = len(targets) - 1
+            slots[at], slots[long] = jax.lax.cond(
+                short_lag, lambda: (fill(at), slots[long]), lambda: (slots[at], fill(long)))
         return tuple(slots), ok
 
     buckets = register_buckets(sizes)
     slots, core_ok = jax.lax.switch(jnp.sum(jnp.asarray(buckets) < model.n_p + 3),
                                     [functools.partial(core_cov, nb) for nb in buckets])
-    branches = [functools.partial(responses, dataclasses.replace(kind0, sizes=dataclasses.replace(
-        r, n_long=lengths[0])), (slots[i], core_ok)) for i, (_, r) in enumerate(registers)]
+    branches = [functools.partial(responses, dataclasses.replace(kind, sizes=r),
+                                  (slots[i], core_ok)) for i, (_, r) in enumerate(registers)]
     branches += [functools.partial(responses, dataclasses.replace(kind, sizes=dataclasses.replace(
-        sizes, n_long=b)), (slots[last], core_ok)) for b in lengths[1:]]
+        sizes, n_long=b)), (slots[-1], core_ok)) for b in lengths[1:]]
     reg_index = jnp.sum(jnp.asarray([n for n, _ in registers]) < model.n_p + 3)
     lag_index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
-    index = jnp.where(lag_index == 0, reg_index, last + lag_index)
+    index = jnp.where(lag_index == 0, reg_index, len(registers) - 1 + lag_index)
     R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(index, branches)
     return _Estimator(p, F0, R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
 

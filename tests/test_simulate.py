@@ -80,15 +80,18 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
     """The estimator on the shortest lag line that holds the relative delay (the
     simulation's lag buckets) gives the whole line's prediction: relative delays at a
     bucket's end, on and off the grid, just past it, and either channel the more
-    delayed."""
+    delayed. On this trial without preview the short line also has the shorter
+    register (14 entries instead of 33): the visual channel's lag at the bucket's end
+    reads its last entry for the LQR."""
     p, cond, sig, kind = setup("A6", N)
     b = simulate.lag_buckets(kind.sizes)[0]
     assert b < kind.sizes.n_long
+    assert simulate.register_sizes(kind.sizes, b)[0][1].n_reg < kind.sizes.n_reg
     # Compiled before the patch (a jitted function traces at its first call).
     short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
     monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
-    for lag in (0.0, b, b + 0.5, b + 1, -b - 0.5):  # tau_ve - tau_vi, samples
+    for lag in (0.0, b, b + 0.5, b + 1, -b + 0.5, -b, -b - 0.5):  # tau_ve - tau_vi
         q = p.replace(tau_vi=0.1 + max(-lag, 0) * TS, tau_ve=0.1 + max(lag, 0) * TS)
         a, w = short(q), whole(q)
         assert bool(a.ok) and bool(w.ok)
@@ -102,12 +105,13 @@ def test_short_register_equals_the_whole_register(monkeypatch):
     just past it, on the grid, and with a relative delay beyond the short lag line
     (the whole register, its core covariance extended from the short one)."""
     p, cond, sig, kind = setup("A14", N)
-    registers = [nb for nb, _ in simulate.register_sizes(kind.sizes)]
+    short_line = simulate.lag_buckets(kind.sizes)[0]
+    registers = [nb for nb, _ in simulate.register_sizes(kind.sizes, short_line)]
     assert len(registers) > 2
     # Compiled before the patch (a jitted function traces at its first call).
     short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
     monkeypatch.setattr(simulate, "RESPONSE_REGISTERS", 1)
-    assert len(simulate.register_sizes(kind.sizes)) == 1
+    assert len(simulate.register_sizes(kind.sizes, short_line)) == 1
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
     cases = [{"T_p": (nb - 3 + 0.4) * TS} for nb in registers[:-1]]
     cases += [{"T_p": (nb - 2) * TS} for nb in registers[:-1]]
