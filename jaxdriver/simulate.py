@@ -302,6 +302,11 @@ def lag_buckets(sizes) -> tuple[int, ...]:
 # three runs a process, 128.7, 123.4, 120.2 -> 118.3, 100.7, 111.3 ms a member (a slow
 # spell). Every length with both lag lines (16 responses) compiled the 14-trial
 # prediction in 231 s, these four in 189 s, none (the core DARE's alone) in 95 s.
+# On the short lag line the register is also only as long as that line needs
+# (``register_sizes``): A1's estimator (one core, best of 60, alternated processes)
+# 3.99, 3.48, 3.75 -> 2.66, 3.48, 2.95 ms. (Before ``response_branch`` clamped its
+# register index, a trial without target, whose one register is empty, ran the long lag
+# line: A3's estimator 3.96, 4.04 -> 2.48, 1.89 ms.)
 RESPONSE_REGISTERS = 4
 
 
@@ -319,6 +324,17 @@ def register_sizes(sizes: Sizes, n_long: int) -> tuple[tuple[int, Sizes], ...]:
     return tuple((nb, dataclasses.replace(short, n_prev=min(sizes.n_prev, nb - 1),
                                           n_reg=max(nb, n_long + 2)))
                  for nb in register_buckets(sizes, RESPONSE_REGISTERS))
+
+
+def response_branch(registers, lengths, n_p, rel_lag):
+    """Which responses a member runs (``_estimator``'s branches): on the short lag line
+    the shortest register that holds its preview points (``n_p + 3`` entries), else the
+    lag line that holds its relative delay, with the whole register. A trial without
+    target has one register, of none."""
+    reg = jnp.minimum(jnp.sum(jnp.asarray([n for n, _ in registers]) < n_p + 3),
+                      len(registers) - 1)
+    lag = jnp.sum(jnp.asarray(lengths) < rel_lag)
+    return jnp.where(lag == 0, reg, len(registers) - 1 + lag)
 
 
 def command_response(cond: Conditions, w_nm, z_nm, N: int, L: int, Ts: float):
@@ -433,9 +449,7 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
                                   (slots[i], core_ok)) for i, (_, r) in enumerate(registers)]
     branches += [functools.partial(responses, dataclasses.replace(kind, sizes=dataclasses.replace(
         sizes, n_long=b)), (slots[-1], core_ok)) for b in lengths[1:]]
-    reg_index = jnp.sum(jnp.asarray([n for n, _ in registers]) < model.n_p + 3)
-    lag_index = jnp.sum(jnp.asarray(lengths) < model.rel_lag)
-    index = jnp.where(lag_index == 0, reg_index, len(registers) - 1 + lag_index)
+    index = response_branch(registers, lengths, model.n_p, model.rel_lag)
     R, anticausal, kappa, gains_ok, q_v = jax.lax.switch(index, branches)
     return _Estimator(p, F0, R, anticausal, kappa, model.D, q_v, admitted & gains_ok)
 

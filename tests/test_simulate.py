@@ -124,6 +124,23 @@ def test_short_register_equals_the_whole_register(monkeypatch):
         assert rel(a.delta, np.asarray(w.delta)) < 1e-11, case
 
 
+@pytest.mark.parametrize("trial", ["A3", "A6", "A14"])
+def test_members_take_the_shortest_responses_that_hold_them(trial):
+    """The branch a member's estimator runs: its register and the short lag line while
+    its relative delay fits that line (a trial without target, whose register is empty,
+    included), else the longer lag line with the whole register."""
+    kind = setup(trial, N)[3]
+    lengths = simulate.lag_buckets(kind.sizes)
+    registers = simulate.register_sizes(kind.sizes, lengths[0])
+    pick = lambda n_p, lag: int(simulate.response_branch(registers, lengths, n_p, lag))
+    n_ps = [nb - 3 for nb, _ in registers] if kind.sizes.n_reg else [10]
+    for i, n_p in enumerate(n_ps):
+        assert pick(n_p, 0) == pick(n_p, lengths[0]) == i
+        assert pick(n_p, lengths[0] + 1) == len(registers)
+    if len(registers) > 1:
+        assert pick(registers[0][0] - 2, 0) == 1  # one point more: the next register
+
+
 def test_register_padding_leaves_prediction_unchanged():
     p, cond, sig, kind = setup("A14", N)
     base = predict_jit(p, cond, sig, kind, TS).delta
