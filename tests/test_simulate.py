@@ -87,8 +87,11 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
     b = simulate.lag_buckets(kind.sizes)[0]
     assert b < kind.sizes.n_long
     assert simulate.register_sizes(kind.sizes, b)[0][1].n_reg < kind.sizes.n_reg
-    # Compiled before the patch (a jitted function traces at its first call).
-    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
+    # Called before the patch, so compiled (or taken from the cache, as the dense
+    # reference tests compiled it) with the buckets: a jitted function traces at its
+    # first call, and later calls of the same signature reuse that program.
+    predict_jit(p, cond, sig, kind, TS)
+    short = lambda q: predict_jit(q, cond, sig, kind, TS)
     monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
     for lag in (0.0, b, b + 0.5, b + 1, -b + 0.5, -b, -b - 0.5):  # tau_ve - tau_vi
@@ -108,8 +111,9 @@ def test_short_register_equals_the_whole_register(monkeypatch):
     short_line = simulate.lag_buckets(kind.sizes)[0]
     registers = [nb for nb, _ in simulate.register_sizes(kind.sizes, short_line)]
     assert len(registers) > 2
-    # Compiled before the patch (a jitted function traces at its first call).
-    short = jax.jit(lambda q: predict(q, cond, sig, kind, TS)).lower(p).compile()
+    # Called before the patch, so compiled with the registers (see above).
+    predict_jit(p, cond, sig, kind, TS)
+    short = lambda q: predict_jit(q, cond, sig, kind, TS)
     monkeypatch.setattr(simulate, "RESPONSE_REGISTERS", 1)
     assert len(simulate.register_sizes(kind.sizes, short_line)) == 1
     whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
