@@ -192,8 +192,15 @@ def core_covariance(model: DriverModel, sizes: Sizes):
     measured entries (up to ``n_p + 2``: visual row ``n`` reads ``n`` and ``n + 1``);
     a lax.map'ed member runs only its own branch."""
     buckets = register_buckets(sizes)
-    index = jnp.sum(jnp.asarray(buckets) < model.n_p + 3)
-    return jax.lax.switch(index, [partial(core_filter, model, sizes, b) for b in buckets])
+    return jax.lax.switch(holding(buckets, model.n_p),
+                          [partial(core_filter, model, sizes, b) for b in buckets])
+
+
+def holding(lengths, n_p):
+    """Index of the shortest of the register ``lengths`` (ascending) that holds the
+    measured entries of a member whose last full preview point is ``n_p`` (``n_p + 3``
+    entries: visual row ``n`` reads ``n`` and ``n + 1``), the longest where none does."""
+    return jnp.minimum(jnp.sum(jnp.asarray(lengths) < n_p + 3), len(lengths) - 1)
 
 
 # Register lengths of the core DARE on preview trials: its cost is cubic in the core

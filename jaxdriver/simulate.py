@@ -65,6 +65,7 @@ from jaxdriver.lqg import (
     core_filter,
     driver_gains,
     extend_register,
+    holding,
     register_buckets,
 )
 from jaxdriver.plant import (
@@ -331,8 +332,7 @@ def response_branch(registers, lengths, n_p, rel_lag):
     the shortest register that holds its preview points (``n_p + 3`` entries), else the
     lag line that holds its relative delay, with the whole register. A trial without
     target has one register, of none."""
-    reg = jnp.minimum(jnp.sum(jnp.asarray([n for n, _ in registers]) < n_p + 3),
-                      len(registers) - 1)
+    reg = holding([n for n, _ in registers], n_p)
     lag = jnp.sum(jnp.asarray(lengths) < rel_lag)
     return jnp.where(lag == 0, reg, len(registers) - 1 + lag)
 
@@ -443,7 +443,7 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
         return tuple(slots), ok
 
     buckets = register_buckets(sizes)
-    slots, core_ok = jax.lax.switch(jnp.sum(jnp.asarray(buckets) < model.n_p + 3),
+    slots, core_ok = jax.lax.switch(holding(buckets, model.n_p),
                                     [functools.partial(core_cov, nb) for nb in buckets])
     branches = [functools.partial(responses, dataclasses.replace(kind, sizes=r),
                                   (slots[i], core_ok)) for i, (_, r) in enumerate(registers)]
