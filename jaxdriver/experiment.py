@@ -20,6 +20,8 @@ NO_PREVIEW_T_P = 0.1  # s; used for trials without preview (§4.2 step 1)
 PARAM_NAMES = (
     "q_delta", "V_a", "V_w", "V_p", "W", "tau_vi", "tau_ve", "T_t", "T_p", "w_nm", "z_nm",
 )  # fmt: skip
+# Parameters identified per vehicle (§4.2); the others are one value for both.
+PER_VEHICLE = ("q_delta", "T_t")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,7 +251,7 @@ class Experiment:
         m = round(step)
         if m == 1:
             return self
-        pick = lambda x: None if x is None else x[::m]  # noqa: E731
+        pick = lambda x: None if x is None else x[::m]
         trials = {name: TrialData(t.spec, pick(t.f_t), pick(t.f_v), pick(t.f_w),
                                   pick(t.f_v_dot), pick(t.delta))
                   for name, t in self.trials.items()}

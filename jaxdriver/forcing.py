@@ -40,7 +40,7 @@ def _companion(num: np.ndarray, den: np.ndarray) -> StateSpace:
     B = np.zeros(n)
     B[-1] = 1.0
     C = num[::-1].copy()  # C[i] multiplies s^i
-    return StateSpace(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C))
+    return StateSpace(A, B, C)  # numpy: importing starts no JAX backend
 
 
 def _poly(*factors) -> np.ndarray:

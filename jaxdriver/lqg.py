@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdriver.blas import matmul as mm
 from jaxdriver.forcing import TARGET_FILTER
 from jaxdriver.plant import (
     CONTROLLED_STATES,
@@ -119,14 +118,9 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     The core DARE itself holds the register only up to the last measured preview point
     (``register_buckets``, ``core_filter``): the entries beyond are the target
     filter's predictions, added exactly afterwards. ``core_cov``, where given, is that
-    covariance with its flag (``core_covariance``): it does not depend on the lag line's
-    length, so models that differ only there share it.
-    Measured and not taken: the visual updates here and the Kalman gain on only the
-    rows that the member's register bucket can measure (a switch over the buckets; 94
-    of 125 rows for the benchmark's typical member). One preview trial alone, one core:
-    77 -> 67 ms; but a population of 20 on both devices was no faster (best of five,
-    two processes each: 336 and 320 -> 334 and 341 ms per member) for 20-25 % more
-    compile.
+    covariance with its flag (``core_filter``; default: solved at the register that
+    holds every preview point): it does not depend on the lag line's length, so models
+    that differ only there share it.
     Returns ``(P, ok)``.
     """
     n = model.Phi.shape[0]
@@ -134,7 +128,9 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     Phi, prec = model.Phi, model.precision
     Q = model.Gam @ model.Qn @ model.Gam.T
     Q_vehicle = model.Gam[:, :3] @ model.Qn[:3, :3] @ model.Gam[:, :3].T  # no target noise
-    Pi_c, ok = core_covariance(model, sizes) if core_cov is None else core_cov
+    if core_cov is None:
+        core_cov = core_filter(model, sizes, register_buckets(sizes, 1)[-1])
+    Pi_c, ok = core_cov
     Pi = jnp.zeros((n, n)).at[jnp.ix_(core, core)].set(Pi_c)
 
     # The less-delayed channel's rows (the same in H and H_aligned): the visual ones or
@@ -162,7 +158,7 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
             # (a symmetric factor would need sqrt(w), and lose the slope at w = 0).
             HX = times(X)
             S = jnp.eye(rows.size) + w[:, None] * times(HX.T).T
-            X = X - mm(HX.T, jnp.linalg.solve(S, w[:, None] * HX))
+            X = X - HX.T @ jnp.linalg.solve(S, w[:, None] * HX)
             return 0.5 * (X + X.T)
 
         return update
@@ -186,16 +182,6 @@ def filter_covariance(model: DriverModel, sizes: Sizes, core_cov=None):
     return X, ok & jnp.all(jnp.isfinite(X))
 
 
-def core_covariance(model: DriverModel, sizes: Sizes):
-    """Filtered covariance of the core state (``core_states``) at ``t - 1 - r`` from its
-    DARE, and the solve's flag: the register cut at the shortest length that holds the
-    measured entries (up to ``n_p + 2``: visual row ``n`` reads ``n`` and ``n + 1``);
-    a lax.map'ed member runs only its own branch."""
-    buckets = register_buckets(sizes)
-    return jax.lax.switch(holding(buckets, model.n_p),
-                          [partial(core_filter, model, sizes, b) for b in buckets])
-
-
 def holding(lengths, n_p):
     """Index of the shortest of the register ``lengths`` (ascending) that holds the
     measured entries of a member whose last full preview point is ``n_p`` (``n_p + 3``
@@ -203,23 +189,17 @@ def holding(lengths, n_p):
     return jnp.minimum(jnp.sum(jnp.asarray(lengths) < n_p + 3), len(lengths) - 1)
 
 
-# Register lengths of the core DARE on preview trials: its cost is cubic in the core
-# size, and the register is sized for the longest preview in the bounds. Entries beyond
-# the measured points are unmeasured predictions of the target and follow from the
-# shorter register exactly (``core_filter``); each member takes the shortest that holds
-# its points. Under vmap every branch runs. Eight measured best: in a population of 20
-# over the 14 trials (both devices, alternated), 16 took 294 against 270 ms per member at
-# best (the same program against itself: 274 against 284) and 37 s more to compile, 4
-# took 317 against 291 ms.
-REGISTER_BUCKETS = 8
 MIN_BUCKET_REGISTER = 48  # registers shorter than this are solved whole
 
 
-def register_buckets(sizes: Sizes, count: int = REGISTER_BUCKETS) -> tuple[int, ...]:
-    """The register lengths ``filter_covariance`` chooses from, shortest first: ``count``
-    of them, evenly spaced (a count that divides ``REGISTER_BUCKETS`` gives a subset of
-    these). The longest holds every preview point the sizes allow (the whole register
-    may be longer, for the LQR's lag)."""
+def register_buckets(sizes: Sizes, count: int) -> tuple[int, ...]:
+    """Register lengths a core DARE may be cut at, shortest first: ``count`` of them,
+    evenly spaced up to the longest that holds every preview point the sizes allow (the
+    whole register may be longer, for the LQR's lag); one below ``MIN_BUCKET_REGISTER``.
+    Entries beyond a member's measured points are unmeasured predictions of the target
+    and follow from the shorter register exactly (``core_filter``), and the DARE's cost
+    is cubic in its size: each member takes the shortest length that holds its points
+    (``holding``)."""
     top = min(sizes.n_reg, sizes.n_prev + 1)
     if top < MIN_BUCKET_REGISTER:
         return (top,)
@@ -229,12 +209,7 @@ def register_buckets(sizes: Sizes, count: int = REGISTER_BUCKETS) -> tuple[int, 
 def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
     """``(A, G, L)`` of the core DARE ``X = A' X (I + G X)^-1 A + L L'`` with the
     register cut after ``nb`` entries (the target filter then feeds entry ``nb - 1``):
-    ``A = Phi'``, ``G = H' R^-1 H`` on the aligned rows, ``L L' = Gam Qn Gam'``.
-    Measured and not taken: on a trial without lateral and yaw forcing (A1, A2, A8, A9)
-    their 12 filter states carry no uncertainty and could leave this DARE (A2, register
-    cut at 93: 36.6 -> 26.9 ms, the same solution to 8e-13), but the trials would then
-    need their own groups (or this switch twice the branches), about doubling the
-    estimator's compile for ~3 % of a member."""
+    ``A = Phi'``, ``G = H' R^-1 H`` on the aligned rows, ``L L' = Gam Qn Gam'``."""
     core = core_states(sizes)
     n_keep = core.size - sizes.n_reg + nb  # plant and lag-1 copies (30), then nb entries
     kept = core[:n_keep]
@@ -242,7 +217,7 @@ def core_dare_inputs(model: DriverModel, sizes: Sizes, nb: int):
     if nb < sizes.n_reg:
         Phi = Phi.at[n_keep - 1, FT].set(TARGET_FILTER.C)
     H = model.H_aligned[:, kept]
-    G = mm(H.T * model.precision, H)
+    G = (H.T * model.precision) @ H
     q = jnp.diag(model.Qn)  # diagonal: Gam Qn Gam' has rank 4, its factor is Gam Qn^1/2
     L = model.Gam[kept] * jnp.where(q > 0, jnp.sqrt(jnp.where(q > 0, q, 1.0)), 0.0)
     return Phi.T, G, L
@@ -291,7 +266,7 @@ def extend_register(model: DriverModel, Pi, nb: int, nr: int):
     Psi = Psi.at[n_keep:].set(jnp.where(lag >= 0, h[np.clip(lag, 0, s - 1)], 0.0))
     Psi = Psi.at[ft].set((Fs[::-1] @ b).T)  # F^(s-1-i) b
     q = model.Qn[3, 3]
-    return mm(mm(T, Pi), T.T) + q * mm(Psi, Psi.T)
+    return T @ Pi @ T.T + q * Psi @ Psi.T
 
 
 def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> DriverGains:
@@ -301,7 +276,7 @@ def driver_gains(model: DriverModel, q_delta, sizes: Sizes, core_cov=None) -> Dr
     P, ok_kf = filter_covariance(model, sizes, core_cov)
     H_times = partial(h_times, model, sizes)
     M = current_gain(P, model.H, model.precision, H_times)
-    A_bar = model.Phi - mm(M, H_times(model.Phi))  # (I - M H) Phi
+    A_bar = model.Phi - M @ H_times(model.Phi)  # (I - M H) Phi
     B_bar = model.Gam[:, 0] - M @ H_times(model.Gam[:, :1])[:, 0]
 
     # s_i = -K Phi^i, i = 0..d_max: the present from base time (filter-then-predict).

@@ -32,7 +32,6 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdriver.blas import matmul as mm
 from jaxdriver.experiment import (
     NO_PREVIEW_T_P,
     PHYSICAL_RANGE,
@@ -154,16 +153,51 @@ class Conditions(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
+class Strategy:
+    """How the estimator's cost is cut to each member's own structure: exact whatever the
+    setting (the results agree to rounding), a trade of run time against compile time.
+    Each choice is a ``lax.switch`` whose branches a member takes one of (one compiled
+    estimator per branch).
+
+    core_registers: register lengths the core Kalman DARE is solved at on a trial with
+      target (``lqg.register_buckets``); a member takes the shortest that holds its
+      preview points.
+    response_registers: register lengths the rest of the estimator (gains, Markov
+      sequences) runs at on the short lag line.
+    lag_lines: lag-line lengths (samples of relative sensory delay) shorter than the
+      whole one that the estimator runs at where the member's relative delay fits.
+    """
+
+    core_registers: int = 8
+    response_registers: int = 4
+    lag_lines: tuple[int, ...] = (8,)
+
+    def __post_init__(self):
+        if self.core_registers < 1 or self.response_registers < 1:
+            raise ValueError("Strategy: core_registers and response_registers must be >= 1")
+        if any(n < 1 for n in self.lag_lines):
+            raise ValueError("Strategy: lag_lines must be positive lengths")
+
+
+FAST = Strategy()  # the fastest run: every cut
+LEAN = Strategy(core_registers=1, response_registers=1, lag_lines=())  # the shortest compile
+
+
+@dataclasses.dataclass(frozen=True)
 class TrialKind:
-    """The static structure of a trial: array sizes and whether T_p, T_t apply."""
+    """The static structure of a trial: array sizes, whether T_p, T_t apply, and the
+    estimator's strategy."""
 
     sizes: Sizes
     uses_preview: bool
     has_target: bool
+    strategy: Strategy = FAST
 
     @classmethod
-    def of(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None) -> TrialKind:
-        return cls(Sizes.for_trial(spec, Ts, bounds), spec.uses_preview, spec.has_target)
+    def of(cls, spec: TrialSpec, Ts: float, bounds: dict | None = None,
+           strategy: Strategy = FAST) -> TrialKind:
+        return cls(Sizes.for_trial(spec, Ts, bounds), spec.uses_preview, spec.has_target,
+                   strategy)
 
 
 class World(NamedTuple):
@@ -458,7 +492,7 @@ def _shift_sources(sizes: Sizes) -> tuple[np.ndarray, np.ndarray]:
 def phi_times(Phi, sizes: Sizes, X):
     """``Phi @ X`` by structure: a product over the plant's columns and gathers for the
     shifts, ``O(26 n k)`` instead of ``O(n^2 k)``."""
-    Y = mm(Phi[:, :N_PLANT], X[:N_PLANT])
+    Y = Phi[:, :N_PLANT] @ X[:N_PLANT]
     rows = np.arange(sizes.n_state)
     for src in _shift_sources(sizes):
         has = src >= 0

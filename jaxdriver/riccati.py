@@ -54,8 +54,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdriver.blas import matmul as mm
-
 SDA_MAX_ITERS = 60  # quadratic convergence: rho^(2^k); 60 covers rho up to 1 - 1e-16
 # Stop when one step changes X by less than this (relative). Convergence is quadratic
 # by then, so the error left is about the square of the last change: 1e-10 leaves
@@ -85,7 +83,7 @@ class RiccatiSolution(NamedTuple):
 def riccati_map(X, A, G, H):
     """One application of the Riccati operator ``A' X (I + G X)^-1 A + H``."""
     n = X.shape[0]
-    return mm(mm(A.T, X), jnp.linalg.solve(jnp.eye(n) + mm(G, X), A)) + H
+    return A.T @ X @ jnp.linalg.solve(jnp.eye(n) + G @ X, A) + H
 
 
 def _sda_factored_step(A, G, L):
@@ -93,16 +91,16 @@ def _sda_factored_step(A, G, L):
     ``Y = I + L'GL``, ``W^-1 = I - GL Y^-1 L'`` and ``H1 = L L' + (A'L) Y^-1 (A'L)'``, so
     the factor doubles its columns and no ``n x n`` inverse or product with ``H`` is
     formed: ``6 n^3 + 10 n^2 r`` flops against ``20 n^3``."""
-    GL = mm(G, L)
-    Y = jnp.eye(L.shape[1]) + mm(L.T, GL)
+    GL = G @ L
+    Y = jnp.eye(L.shape[1]) + L.T @ GL
     R = jnp.linalg.cholesky(0.5 * (Y + Y.T))  # Y >= I: well conditioned
     Rinv = jax.scipy.linalg.solve_triangular(R, jnp.eye(L.shape[1]), lower=True)
-    GLc = mm(GL, Rinv.T)  # GL Y^-1 GL' = GLc GLc', as Y^-1 = Rinv' Rinv
-    WA = A - mm(GLc, mm(Rinv, mm(L.T, A)))
-    WG = G - mm(GLc, GLc.T)
-    A1 = mm(A, WA)
-    G1 = G + mm(mm(A, WG), A.T)
-    L1 = jnp.concatenate([L, mm(A.T, mm(L, Rinv.T))], axis=1)
+    GLc = GL @ Rinv.T  # GL Y^-1 GL' = GLc GLc', as Y^-1 = Rinv' Rinv
+    WA = A - GLc @ (Rinv @ (L.T @ A))
+    WG = G - GLc @ GLc.T
+    A1 = A @ WA
+    G1 = G + A @ WG @ A.T
+    L1 = jnp.concatenate([L, A.T @ (L @ Rinv.T)], axis=1)
     return A1, 0.5 * (G1 + G1.T), L1
 
 
@@ -113,11 +111,11 @@ def _dense_step(state):
     # triangular solves run at about half its matrix-product speed, so this step is
     # ~20% faster at n ~ 200. (W = I + G H has its eigenvalues >= 1, as G, H >= 0; the
     # residuals and the scipy comparisons keep the same digits.)
-    Winv = jnp.linalg.inv(jnp.eye(n) + mm(Gk, Hk))
-    WA, WG = mm(Winv, Ak), mm(Winv, Gk)
-    A1 = mm(Ak, WA)
-    G1 = Gk + mm(mm(Ak, WG), Ak.T)
-    H1 = Hk + mm(mm(Ak.T, Hk), WA)
+    Winv = jnp.linalg.inv(jnp.eye(n) + Gk @ Hk)
+    WA, WG = Winv @ Ak, Winv @ Gk
+    A1 = Ak @ WA
+    G1 = Gk + Ak @ WG @ Ak.T
+    H1 = Hk + Ak.T @ Hk @ WA
     G1 = 0.5 * (G1 + G1.T)
     H1 = 0.5 * (H1 + H1.T)
     return k + 1, A1, G1, H1, _change(H1 - Hk, H1)
@@ -143,10 +141,10 @@ def _low_rank_factor(A, rank: int):
     """``A ~ U V'`` with ``rank`` columns, ``V`` orthonormal and the scale in ``U`` (a
     range finder's), and whether it reproduces ``A`` to rounding (``LOW_RANK_RTOL``)."""
     omega = jnp.asarray(np.random.default_rng(0).standard_normal((A.shape[0], rank)))
-    Q, _ = jnp.linalg.qr(mm(A, omega))  # A ~ Q (A' Q)'
-    V, S, Yt = jnp.linalg.svd(mm(A.T, Q), full_matrices=False)
-    U = mm(Q, Yt.T) * S
-    return U, V, _change(A - mm(U, V.T), A) <= LOW_RANK_RTOL
+    Q, _ = jnp.linalg.qr(A @ omega)  # A ~ Q (A' Q)'
+    V, S, Yt = jnp.linalg.svd(A.T @ Q, full_matrices=False)
+    U = Q @ Yt.T * S
+    return U, V, _change(A - U @ V.T, A) <= LOW_RANK_RTOL
 
 
 def _low_rank_finish(state, rank: int):
@@ -180,14 +178,14 @@ def _low_rank_finish(state, rank: int):
 
     def low_rank(s):
         k, _, Gk, Hk, delta = s
-        X = jnp.linalg.solve(jnp.eye(n) + mm(Gk, Hk),
-                             jnp.concatenate([U, mm(Gk, V)], axis=1))
+        X = jnp.linalg.solve(jnp.eye(n) + Gk @ Hk,
+                             jnp.concatenate([U, Gk @ V], axis=1))
         X1, X2 = X[:, :rank], X[:, rank:]  # W^-1 U, W^-1 G V
-        c = mm(V.T, X2)
-        alpha = mm(U.T, mm(Hk, X1))
-        small = (k, mm(V.T, X1), 0.5 * (c + c.T), 0.5 * (alpha + alpha.T), delta)
+        c = V.T @ X2
+        alpha = U.T @ (Hk @ X1)
+        small = (k, V.T @ X1, 0.5 * (c + c.T), 0.5 * (alpha + alpha.T), delta)
         Sigma = jax.lax.while_loop(_not_done, _dense_step, small)[3]
-        return Hk + mm(mm(V, Sigma), V.T)
+        return Hk + V @ Sigma @ V.T
 
     def dense(s):
         return jax.lax.while_loop(_not_done, _dense_step, s)[3]
@@ -207,7 +205,7 @@ def _sda(A, G, H, L=None, rank: int | None = None):
         while 3 * L.shape[1] <= 2 * n:
             A, G, L = _sda_factored_step(A, G, L)
             k0 += 1
-        H = mm(L, L.T)
+        H = L @ L.T
     if rank is None:
         rank = _finish_rank(n)
         low_rank = rank is not None
@@ -240,108 +238,121 @@ def _solve_impl(A, G, H, L=None):
     return RiccatiSolution(jnp.where(ok, X, jnp.zeros_like(X)), ok)
 
 
-_solve = jax.custom_vjp(lambda A, G, H: _solve_impl(A, G, H))
-
-
-def _solve_fwd(A, G, H):
-    sol = _solve_impl(A, G, H)
-    return sol, (sol.X, sol.ok, A, G, H)
-
-
 def closed_loop(X, A, G):
     """``Ac = (I + G X)^-1 A``: the derivative of the Riccati map at X is ``Ac' dX Ac``."""
     n = X.shape[0]
-    return jnp.linalg.solve(jnp.eye(n) + mm(G, X), A)
+    return jnp.linalg.solve(jnp.eye(n) + G @ X, A)
 
 
-def solve_stein(Ac, Q, rtol: float | None = None):
-    """Solve ``L = Ac L Ac' + Q`` by Smith doubling (requires rho(Ac) < 1).
+def _smith(Ac, Q):
+    """``L = Ac L Ac' + Q`` by Smith doubling, ``L_(k+1) = L_k + A_k L_k A_k'``, ``A_(k+1)
+    = A_k^2`` (requires rho(Ac) < 1). It stops once ``|A_k|_F^2 <= SMITH_RTOL``, which
+    bounds the next increment relative to ``L_k``: a test on ``A_k`` alone, so that
+    right-hand sides batched against one ``Ac`` (tangents under ``jacfwd``) share one
+    loop and its powers. Once ``2^k`` has passed the shift lines ``A_k = U V'`` has low
+    rank, and ``L = L_k + U Sigma U'`` with ``Sigma = (V'U) Sigma (V'U)' + V' L_k V``, an
+    ``r x r`` equation (``_finish_rank``)."""
 
-    With ``rtol`` the doubling stops once a step adds less than ``rtol`` (relative):
-    the increments shrink like ``rho^(2^k)``, so what is left is far below rounding.
-    That is a ``while_loop``, not reverse-differentiable, and it finishes like the
-    DARE's doubling where ``Ac^(2^k)`` has lost the shift lines' rank (an ``r x r``
-    equation; on the preview filter's adjoint 19 -> 11 ms, one core); without ``rtol``
-    a fixed ``SMITH_ITERS`` steps run, differentiable by ``grad``.
-    """
-    if rtol is None:
-        def body(_, state):
-            Ak, L = state
-            return mm(Ak, Ak), L + mm(mm(Ak, L), Ak.T)
-
-        _, L = jax.lax.fori_loop(0, SMITH_ITERS, body, (Ac, Q))
-        return L
-
-    def cond(state):
-        k, _, _, change = state
-        return (k < SMITH_ITERS) & (change > rtol)
+    def going(state):
+        k, Ak, _ = state
+        return (k < SMITH_ITERS) & (jnp.sum(Ak * Ak) > SMITH_RTOL)
 
     def body(state):
-        k, Ak, L, _ = state
-        step = mm(mm(Ak, L), Ak.T)
-        L = L + step
-        change = jnp.linalg.norm(step) / jnp.maximum(jnp.linalg.norm(L), 1e-300)
-        return k + 1, mm(Ak, Ak), L, change
+        k, Ak, L = state
+        return k + 1, Ak @ Ak, L + Ak @ L @ Ak.T
 
     n = Ac.shape[0]
     rank = _finish_rank(n)
-    state = (0, Ac, Q, jnp.asarray(jnp.inf, Q.dtype))
+    state = (0, Ac, Q)
     if rank is None:
-        return jax.lax.while_loop(cond, body, state)[2]
-    # Once 2^k has passed the shift lines, Ac^(2^k) = U V' has low rank, and L = L_k +
-    # U Sigma U' with Sigma = V' L V the solution of the r x r equation
-    # Sigma = (V'U) Sigma (V'U)' + V' L_k V (from L = L_k + Ac^(2^k) L Ac^(2^k)').
+        return jax.lax.while_loop(going, body, state)[2]
     k_switch = math.ceil(math.log2(n))
-    state = jax.lax.while_loop(lambda s: (s[0] < k_switch) & cond(s), body, state)
+    state = jax.lax.while_loop(lambda s: (s[0] < k_switch) & going(s), body, state)
     U, V, fits = _low_rank_factor(state[1], rank)
 
     def low_rank(s):
-        k, _, L, change = s
-        C = mm(V.T, U)
-        Sigma = jax.lax.while_loop(cond, body, (k, C, mm(mm(V.T, L), V), change))[2]
-        return L + mm(mm(U, 0.5 * (Sigma + Sigma.T)), U.T)
+        k, _, L = s
+        Sigma = jax.lax.while_loop(going, body, (k, V.T @ U, V.T @ L @ V))[2]
+        return L + U @ (0.5 * (Sigma + Sigma.T)) @ U.T
 
-    return jax.lax.cond(fits & cond(state), low_rank,
-                        lambda s: jax.lax.while_loop(cond, body, s)[2], state)
-
-
-def _solve_bwd(res, cot):
-    X, ok, A, G, H = res
-    Xbar = cot.X
-    Xbar = 0.5 * (Xbar + Xbar.T)
-    Ac = closed_loop(X, A, G)
-    # Fixed point X = F(X, theta): dX = Ac' dX Ac + dF/dtheta; adjoint Stein equation.
-    Lam = solve_stein(Ac, Xbar, rtol=SMITH_RTOL)
-    _, vjp = jax.vjp(lambda a, g, h: riccati_map(X, a, g, h), A, G, H)
-    gA, gG, gH = vjp(Lam)
-    zero = jnp.zeros_like
-    keep = lambda g: jnp.where(ok & jnp.all(jnp.isfinite(g)), g, zero(g))
-    return keep(gA), keep(gG), keep(gH)
+    return jax.lax.cond(fits & going(state), low_rank,
+                        lambda s: jax.lax.while_loop(going, body, s)[2], state)
 
 
-_solve.defvjp(_solve_fwd, _solve_bwd)
+def _stein_linear_solve(Ac, rhs):
+    """The ``L`` of ``L = Ac L Ac' + rhs`` as a linear solve in ``rhs`` whose transpose,
+    ``Lam = Ac' Lam Ac + rhs``, is the same doubling on ``Ac'``: forward mode solves the
+    one, reverse mode (by transposition) the other."""
+    return jax.lax.custom_linear_solve(
+        lambda L: L - Ac @ L @ Ac.T, rhs,
+        solve=lambda _, b: _smith(Ac, b),
+        transpose_solve=lambda _, b: _smith(Ac.T, b))
 
 
-def _factored_impl(A, G, L):
-    return _solve_impl(A, G, mm(L, L.T), L)
+@jax.custom_jvp
+def solve_stein(Ac, Q):
+    """Solve the Stein (discrete Lyapunov) equation ``L = Ac L Ac' + Q`` by Smith doubling
+    (requires rho(Ac) < 1).
+
+    Args:
+      Ac: (n, n). Q: (n, n).
+    Returns:
+      ``L`` (n, n). Derivatives by the implicit function theorem: ``dL = Ac dL Ac' +
+      dAc L Ac' + Ac L dAc' + dQ``, the same Stein equation in the tangent.
+    """
+    return _smith(Ac, Q)
 
 
-_solve_factored = jax.custom_vjp(_factored_impl)
+@solve_stein.defjvp
+def _solve_stein_jvp(primals, tangents):
+    Ac, Q = primals
+    dAc, dQ = tangents
+    L = solve_stein(Ac, Q)
+    step = dAc @ L @ Ac.T
+    return L, _stein_linear_solve(Ac, step + step.T + dQ)
 
 
-def _factored_fwd(A, G, L):
-    H = mm(L, L.T)
-    sol = _solve_impl(A, G, H, L)
-    return sol, (sol.X, sol.ok, A, G, H, L)
+def _tangent(sol: RiccatiSolution, A, G, dA, dG, dH):
+    """``dX`` of the DARE solution ``X = F(X; A, G, H)``, ``F`` the Riccati map: the
+    fixed point's tangent solves ``dX = Ac' dX Ac + dF`` (``Ac = closed_loop``, ``dF``
+    the map's tangent at fixed ``X``). Zero where the solve failed."""
+    X, ok = sol
+    _, dF = jax.jvp(lambda a, g, h: riccati_map(X, a, g, h), (A, G, jnp.zeros_like(X)),
+                    (dA, dG, dH))
+    # A failed solve's Ac may be unstable: the doubling then runs on zeros instead.
+    Ac = jnp.where(ok, closed_loop(X, A, G), 0.0)
+    dX = _stein_linear_solve(Ac.T, jnp.where(ok, 0.5 * (dF + dF.T), 0.0))
+    return RiccatiSolution(jnp.where(ok, dX, 0.0), _no_tangent(ok))
 
 
-def _factored_bwd(res, cot):
-    *res, L = res
-    gA, gG, gH = _solve_bwd(tuple(res), cot)
-    return gA, gG, mm(gH + gH.T, L)  # H = L L'
+def _no_tangent(x):
+    return np.zeros(np.shape(x), jax.dtypes.float0)
 
 
-_solve_factored.defvjp(_factored_fwd, _factored_bwd)
+@jax.custom_jvp
+def _solve(A, G, H):
+    return _solve_impl(A, G, H)
+
+
+@_solve.defjvp
+def _solve_jvp(primals, tangents):
+    A, G, H = primals
+    sol = _solve(A, G, H)
+    return sol, _tangent(sol, A, G, *tangents)
+
+
+@jax.custom_jvp
+def _solve_factored(A, G, L):
+    return _solve_impl(A, G, L @ L.T, L)
+
+
+@_solve_factored.defjvp
+def _solve_factored_jvp(primals, tangents):
+    A, G, L = primals
+    dA, dG, dL = tangents
+    sol = _solve_factored(A, G, L)
+    dLLt = dL @ L.T
+    return sol, _tangent(sol, A, G, dA, dG, dLLt + dLLt.T)  # H = L L'
 
 
 def solve_dare(A, G, H) -> RiccatiSolution:

@@ -48,10 +48,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental.shard_map import shard_map as _shard_map
 
-from jaxdriver.blas import matmul as mm
 from jaxdriver.experiment import (
+    PARAM_NAMES,
+    PER_VEHICLE,
     SEARCH_BOUNDS,
     TRIALS,
     DriverParams,
@@ -69,9 +69,11 @@ from jaxdriver.lqg import (
     register_buckets,
 )
 from jaxdriver.plant import (
+    FAST,
     N_PLANT,
     Conditions,
     Sizes,
+    Strategy,
     TrialKind,
     driver_model,
     effective_preview,
@@ -131,8 +133,8 @@ def _doubling(C, A, b: int):
     R = C[None]
     powers = [A]
     while R.shape[0] < b:
-        R = jnp.concatenate([R, mm(R.reshape(-1, A.shape[0]), powers[-1]).reshape(R.shape)])
-        powers.append(mm(powers[-1], powers[-1]))
+        R = jnp.concatenate([R, (R.reshape(-1, A.shape[0]) @ powers[-1]).reshape(R.shape)])
+        powers.append(powers[-1] @ powers[-1])
     return R, powers
 
 
@@ -159,11 +161,11 @@ def markov_sequence(C, A, B, N: int, doubled=None):
     J = -(-N // b)
 
     def giant(Y, _):
-        return mm(Ab, Y), Y
+        return Ab @ Y, Y
 
     _, cols = jax.lax.scan(giant, B, None, length=J)  # (J, n, k)
     n, p = A.shape[0], rows.shape[1]
-    out = mm(rows.reshape(b * p, n), cols.transpose(1, 0, 2).reshape(n, J * k))
+    out = rows.reshape(b * p, n) @ cols.transpose(1, 0, 2).reshape(n, J * k)
     return out.reshape(b, p, J, k).transpose(2, 0, 1, 3).reshape(J * b, p, k)[:N]
 
 
@@ -258,7 +260,7 @@ def _target_terms(gains: DriverGains, kind: TrialKind, F0, doubled):
     n = np.arange(n_prev)
     lag = n[:, None] - n[None, :]
     TF = jnp.where(lag >= 0, F0[np.clip(lag, 0, n_prev - 1)], 0.0)
-    m = mm(MT, TF)
+    m = MT @ TF
 
     # w_0 = sum_n A^n M_n and u = sum_s A^s m_s (x_corr = u - m_0) by pairwise Horner:
     # sum_i A^i z_i = sum_i A^(2i) (z_2i + A z_(2i+1)), one product with each A^(2^j)
@@ -270,61 +272,41 @@ def _target_terms(gains: DriverGains, kind: TrialKind, F0, doubled):
         if Z.shape[1] == 1:
             break
         odd = Z[:, 1::2]
-        Z = Z[:, 0::2] + mm(P, odd.reshape(odd.shape[0], -1)).reshape(odd.shape)
+        Z = Z[:, 0::2] + (P @ odd.reshape(odd.shape[0], -1)).reshape(odd.shape)
     w0, u = Z[:, 0, 0], Z[:, 0, 1]
     # kappa0 w_s = sum_{n >= s} (kappa0 A^(n-s)) M_n, from the rows kappa0 A^t.
-    Pm = mm(rows[:n_prev, 0], MT)  # Pm[t, n] = kappa0 A^t M_n
+    Pm = rows[:n_prev, 0] @ MT  # Pm[t, n] = kappa0 A^t M_n
     s = np.arange(n_prev - 1, 0, -1)[:, None]  # S .. 1
     taps = jnp.where(n[None] >= s, Pm[np.clip(n[None] - s, 0, None), n[None]], 0.0)
     return w0, u - m[:, 0], taps.sum(1)
 
 
-# Lag-line lengths the estimator's responses are computed at, besides the whole: a
-# member whose relative delay fits a shorter line gets the same responses from it (the
-# slots beyond its lag are dead: nothing reads them and no innovation reaches the rest
-# through them), at a fraction of the cost. A lax.map'ed member runs only its own
-# length; under vmap every one runs.
-LAG_BUCKETS = (8,)
+def lag_buckets(kind: TrialKind) -> tuple[int, ...]:
+    """The lag-line lengths the estimator's responses run at, shortest first, the whole
+    one last (``Strategy.lag_lines``): a member whose relative delay fits a shorter line
+    gets the same responses from it (the slots beyond its lag are dead: nothing reads
+    them and no innovation reaches the rest through them)."""
+    sizes = kind.sizes
+    return tuple(sorted({b for b in kind.strategy.lag_lines if b < sizes.n_long}
+                        | {sizes.n_long}))
 
 
-def lag_buckets(sizes) -> tuple[int, ...]:
-    """The lag-line lengths ``_loop`` chooses from, shortest first, the whole one last."""
-    return tuple(sorted({b for b in LAG_BUCKETS if b < sizes.n_long} | {sizes.n_long}))
-
-
-# Register lengths the estimator's responses are computed at (on the shortest lag
-# line): a member takes the shortest that holds its preview points, and its whole
-# estimator then runs on the shorter state (the preview kind's 170 states with the
-# short lag line, 139 with the register cut at 93), not only its core DARE. Every
-# other one of the core DARE's lengths (``lqg.register_buckets``): each costs a
-# compile of the estimator's responses (~10 s). Measured 2026-12-21 (AMD EPYC,
-# alternated processes): A7's estimator alone, one core, best of 30, 31.0 and 33.0 ->
-# 20.7 and 28.2 ms; a population of 16 over the 14 trials on both devices, best of
-# three runs a process, 128.7, 123.4, 120.2 -> 118.3, 100.7, 111.3 ms a member (a slow
-# spell). Every length with both lag lines (16 responses) compiled the 14-trial
-# prediction in 231 s, these four in 189 s, none (the core DARE's alone) in 95 s.
-# On the short lag line the register is also only as long as that line needs
-# (``register_sizes``): A1's estimator (one core, best of 60, alternated processes)
-# 3.99, 3.48, 3.75 -> 2.66, 3.48, 2.95 ms. (Before ``response_branch`` clamped its
-# register index, a trial without target, whose one register is empty, ran the long lag
-# line: A3's estimator 3.96, 4.04 -> 2.48, 1.89 ms.)
-RESPONSE_REGISTERS = 4
-
-
-def register_sizes(sizes: Sizes, n_long: int) -> tuple[tuple[int, Sizes], ...]:
+def register_sizes(kind: TrialKind, n_long: int) -> tuple[tuple[int, Sizes], ...]:
     """``(nb, sizes_nb)`` for each register length ``nb`` the responses run at on a lag
-    line of ``n_long`` slots, shortest first: the sizes of a model whose preview rows
-    and register end there (rows and entries beyond a member's measured points change
-    nothing, MODEL.md §7). The register also holds ``ft~(k)`` for the LQR, ``a + 1``
-    entries in with ``a <= n_long`` the visual channel's lag behind base time
+    line of ``n_long`` slots, shortest first (``Strategy.response_registers`` of the
+    core DARE's lengths, ``lqg.register_buckets``): the sizes of a model whose preview
+    rows and register end there (rows and entries beyond a member's measured points
+    change nothing, MODEL.md §7). The register also holds ``ft~(k)`` for the LQR, ``a +
+    1`` entries in with ``a <= n_long`` the visual channel's lag behind base time
     (``Sizes.for_trial``): on a short lag line a trial without preview needs 14 entries
     instead of the whole line's 33."""
+    sizes = kind.sizes
     short = dataclasses.replace(sizes, n_long=n_long)
     if not sizes.n_reg:
         return ((0, short),)
     return tuple((nb, dataclasses.replace(short, n_prev=min(sizes.n_prev, nb - 1),
                                           n_reg=max(nb, n_long + 2)))
-                 for nb in register_buckets(sizes, RESPONSE_REGISTERS))
+                 for nb in register_buckets(sizes, kind.strategy.response_registers))
 
 
 def response_branch(registers, lengths, n_p, rel_lag):
@@ -415,11 +397,11 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
                 x = gains.A_bar @ x + mv
                 return x, gains.kappa0 @ x
 
-            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), mm(seen, M.T))
+            _, q_v = jax.lax.scan(kf, jnp.zeros(M.shape[0]), seen @ M.T)
         return R, anticausal, gains.kappa, gains.ok, q_v
 
-    lengths = lag_buckets(sizes)
-    registers = register_sizes(sizes, lengths[0])
+    lengths = lag_buckets(kind)
+    registers = register_sizes(kind, lengths[0])
     kind0 = dataclasses.replace(kind, sizes=dataclasses.replace(sizes, n_long=lengths[0]))
     model = driver_model(p, cond, kind0, Ts)
     short_lag = model.rel_lag <= lengths[0]
@@ -442,7 +424,7 @@ def _estimator(p: DriverParams, cond: Conditions, sig: TrialSignals, kind: Trial
                 short_lag, lambda: (fill(at), slots[long]), lambda: (slots[at], fill(long)))
         return tuple(slots), ok
 
-    buckets = register_buckets(sizes)
+    buckets = register_buckets(sizes, kind.strategy.core_registers)
     slots, core_ok = jax.lax.switch(holding(buckets, model.n_p),
                                     [functools.partial(core_cov, nb) for nb in buckets])
     branches = [functools.partial(responses, dataclasses.replace(kind, sizes=r),
@@ -665,14 +647,17 @@ class PreparedExperiment(eqx.Module):
         return tuple(sorted({v for g in self.groups for v in g.vehicles}))
 
 
-def prepare(experiment: Experiment, *, bounds: dict | None = None) -> PreparedExperiment:
+def prepare(experiment: Experiment, *, bounds: dict | None = None,
+            strategy: Strategy = FAST) -> PreparedExperiment:
     """Group an experiment's trials by static structure; sizes come from ``bounds``
     (default: the identification search box), so one compiled prediction serves every
-    parameter set inside them."""
+    parameter set inside them. ``strategy`` trades the estimator's run time against its
+    compile time (``plant.Strategy``: ``FAST``, the default, or ``LEAN``); the results
+    are the same to rounding."""
     Ts = experiment.Ts
     buckets: dict = {}
     for name, trial in experiment.trials.items():
-        kind = TrialKind.of(trial.spec, Ts, bounds)
+        kind = TrialKind.of(trial.spec, Ts, bounds, strategy)
         buckets.setdefault((kind, trial.n_samples), []).append((name, trial))
     groups = []
     for (kind, _), members in buckets.items():
@@ -691,12 +676,14 @@ def params_by_vehicle(table: dict, vehicles) -> dict[str, DriverParams]:
     return {v: DriverParams.make(**params_for_vehicle(table, v)) for v in vehicles}
 
 
+@jax.jit
 def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperiment
                        ) -> dict[str, Prediction]:
     """``delta_sim`` of every trial; ``params`` maps vehicle name to parameters.
 
-    Pure in ``params``: jit, vmap (over a population axis of the fields) and grad
-    apply.
+    Compiled once per ``prepared``'s structure (its arrays are arguments, not
+    constants). Pure in ``params``: vmap (over a population axis of the fields), grad
+    and jvp apply.
     """
     Ts = prepared.Ts
     out = {}
@@ -719,15 +706,60 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
     return out
 
 
+def parameter_columns(vehicles, free=PARAM_NAMES) -> tuple[tuple[str, str | None], ...]:
+    """The columns of ``prediction_jacobian``: ``(name, vehicle)`` for each free
+    parameter, in ``free``'s order; a parameter identified per vehicle (``PER_VEHICLE``)
+    has one column per vehicle, the others one column (``vehicle = None``) that moves
+    every vehicle's value together."""
+    unknown = [n for n in free if n not in PARAM_NAMES]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; known: "
+                         + ", ".join(PARAM_NAMES))
+    return tuple((n, v) for n in free
+                 for v in (sorted(vehicles) if n in PER_VEHICLE else [None]))
+
+
+@functools.partial(jax.jit, static_argnames=("free",))
+def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
+                        free: tuple[str, ...] = PARAM_NAMES):
+    """``delta_sim`` of every trial and its Jacobian ``d delta_sim / d theta``.
+
+    ``theta`` are the ``parameter_columns(params, free)`` (shared parameters move every
+    vehicle's value). Forward mode: one primal evaluation, the tangents of all columns
+    batched against it, so each switch and while loop of the model runs only the
+    member's own branch. The gradient of a scalar ``c(delta_sim)`` is ``J' dc/d delta``.
+
+    Returns ``(predictions, jacobians)``: ``predictions`` as ``predict_experiment``'s,
+    ``jacobians[name]`` shaped ``(N, n_columns)``, zero where the trial's prediction
+    failed (``ok`` False).
+    """
+    columns = parameter_columns(params, free)
+
+    def basis(name, vehicle):  # the tangent of column (name, vehicle)
+        return {u: jax.tree.map(jnp.zeros_like, p)._replace(
+            **{name: jnp.full_like(getattr(p, name), float(vehicle in (None, u)))})
+            for u, p in params.items()}
+
+    tangents = jax.tree.map(lambda *x: jnp.stack(x), *(basis(*c) for c in columns))
+
+    def deltas(q):
+        preds = predict_experiment(q, prepared)
+        return {k: v.delta for k, v in preds.items()}, preds
+
+    def push(t):
+        _, dy, preds = jax.jvp(deltas, (params,), (t,), has_aux=True)
+        return preds, dy
+
+    preds, jac = jax.vmap(push, out_axes=(None, -1))(tangents)
+    return preds, {k: jnp.where(preds[k].ok, J, 0.0) for k, J in jac.items()}
+
+
 def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
     """``delta_sim`` of every trial for one parameter table (values or per-vehicle
     objects), with array sizes that hold exactly these values."""
     prepared = prepare(experiment, bounds=_bounds_covering(table, experiment))
     params = params_by_vehicle(table, prepared.vehicles)
-    return _predict_experiment_jit(params, prepared)
-
-
-_predict_experiment_jit = jax.jit(predict_experiment)
+    return predict_experiment(params, prepared)
 
 
 def generate_experiment(table: dict, *, trials=None, seed: int = 0, duration: float = 120.0,
@@ -816,14 +848,23 @@ def map_population(fn, params, *args, batch_size: int = 1):
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
         spec = jax.sharding.PartitionSpec
-        local = _shard_map(local, mesh=mesh, in_specs=(spec("pop"),) + (spec(),) * len(args),
-                           out_specs=spec("pop"), check_rep=False)
+        local = jax.shard_map(local, mesh=mesh, in_specs=(spec("pop"),) + (spec(),) * len(args),
+                           out_specs=spec("pop"), check_vma=False)
     out = local(params, *args)
     return jax.tree.map(lambda x: x[:size], out) if pad else out
 
 
+@functools.partial(jax.jit, static_argnames=("batch_size",))
 def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
                        batch_size: int = 1) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
-    population axis (see ``map_population``)."""
+    population axis (see ``map_population``). Compiled once per shapes."""
     return map_population(predict_experiment, params, prepared, batch_size=batch_size)
+
+
+@functools.partial(jax.jit, static_argnames=("free", "batch_size"))
+def jacobian_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
+                        free: tuple[str, ...] = PARAM_NAMES, batch_size: int = 1):
+    """``prediction_jacobian`` for a population (see ``map_population``)."""
+    return map_population(functools.partial(prediction_jacobian, free=free), params,
+                          prepared, batch_size=batch_size)

@@ -1,5 +1,5 @@
-"""Loaded by pytest before any test module: jaxdriver's thread settings (single-threaded
-OpenBLAS, one JAX device per core) must precede scipy's import to take effect."""
+"""Loaded by pytest before any test module: the XLA flags and jaxdriver's CPU set-up (one
+JAX device per core, single-threaded kernels) must precede JAX's backend start."""
 
 import os
 
@@ -19,7 +19,9 @@ import pytest
 # test processes, which call the command in-process; test_cli tries it in a subprocess.
 os.environ.setdefault("JAXDRIVER_CACHE_DIR", "")
 
-import jaxdriver  # noqa: F401
+import jaxdriver  # noqa: E402
+
+jaxdriver.configure_cpu()
 
 
 @pytest.fixture(autouse=True, scope="module")

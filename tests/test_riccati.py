@@ -158,7 +158,7 @@ def test_short_register_filter_equals_the_whole_register():
     length (bucket) of a preview trial, at its shortest admissible point count (the
     fractional point on its last entry) and with the full points on and off the grid."""
     p0, cond, _, kind = setup("A7", 10)
-    buckets = register_buckets(kind.sizes)
+    buckets = register_buckets(kind.sizes, kind.strategy.core_registers)
     assert len(buckets) > 2 and buckets[-1] == kind.sizes.n_prev + 1
     filter_at = jax.jit(core_filter, static_argnums=(1, 2))  # one compile a length
     checked = 0
@@ -211,7 +211,7 @@ def test_driver_plant_filter_is_stable_across_the_search_box():
     its slow subspace and finished on a small DARE (1.7x faster) moved by 0.7-3e-9."""
     _, cond, _, kind = setup("A1", 10)
     pop = random_params(8, seed=3)
-    (nb,) = register_buckets(kind.sizes)
+    (nb,) = register_buckets(kind.sizes, kind.strategy.core_registers)
 
     def inputs(p):  # the DARE that filter_covariance solves
         return core_dare_inputs(driver_model(p, cond, kind, TS), kind.sizes, nb)
@@ -293,7 +293,7 @@ def test_low_rank_finish_tries_again_one_dense_step_later(early, fits):
     fit then either, and the dense steps go on. Either way: dense doubling's solution."""
     p, cond, _, kind = setup("A7", 10)
     model = driver_model(p, cond, kind, TS)
-    nb = next(b for b in register_buckets(kind.sizes) if b >= int(model.n_p) + 3)
+    nb = next(b for b in register_buckets(kind.sizes, kind.strategy.core_registers) if b >= int(model.n_p) + 3)
     A, G, L = core_dare_inputs(model, kind.sizes, nb)
     n = A.shape[0]
     k_switch = int(np.ceil(np.log2(n)))
@@ -335,7 +335,7 @@ def test_low_rank_finish_equals_the_dense_doubling():
         return jax.jit(jax.vmap(lambda a, g, f: riccati._sda(a, g, f @ f.T, f, rank=rank)))
 
     low, dense, too_small = sda(), sda(10**6), sda(12)
-    lengths = [nb for nb in register_buckets(kind.sizes)
+    lengths = [nb for nb in register_buckets(kind.sizes, kind.strategy.core_registers)
                if nb + 30 >= 3 * riccati.MIN_LOW_RANK]
     assert len(lengths) >= 6
     for nb in lengths:
@@ -367,7 +367,7 @@ def test_adjoint_stein_low_rank_finish_equals_smith_doubling():
     up to 1e-12, 3e-9 off both.)"""
     _, cond, _, kind = setup("A7", 10)
     pop = random_params(3, seed=5)
-    nb = register_buckets(kind.sizes)[-1]
+    nb = register_buckets(kind.sizes, kind.strategy.core_registers)[-1]
     k_switch = int(np.ceil(np.log2(nb + 30)))
     Q = np.random.default_rng(2).normal(size=(nb + 30, nb + 30))
     Q = Q + Q.T

@@ -76,7 +76,7 @@ def test_noisy_simulation_matches_reference_loop():
     assert rel(ours.delta, theirs["delta"]) < 1e-8
 
 
-def test_short_lag_line_equals_the_whole_line(monkeypatch):
+def test_short_lag_line_equals_the_whole_line():
     """The estimator on the shortest lag line that holds the relative delay (the
     simulation's lag buckets) gives the whole line's prediction: relative delays at a
     bucket's end, on and off the grid, just past it, and either channel the more
@@ -84,16 +84,14 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
     register (14 entries instead of 33): the visual channel's lag at the bucket's end
     reads its last entry for the LQR."""
     p, cond, sig, kind = setup("A6", N)
-    b = simulate.lag_buckets(kind.sizes)[0]
+    b = simulate.lag_buckets(kind)[0]
     assert b < kind.sizes.n_long
-    assert simulate.register_sizes(kind.sizes, b)[0][1].n_reg < kind.sizes.n_reg
-    # Called before the patch, so compiled (or taken from the cache, as the dense
-    # reference tests compiled it) with the buckets: a jitted function traces at its
-    # first call, and later calls of the same signature reuse that program.
-    predict_jit(p, cond, sig, kind, TS)
+    assert simulate.register_sizes(kind, b)[0][1].n_reg < kind.sizes.n_reg
+    whole_line = dataclasses.replace(kind, strategy=dataclasses.replace(kind.strategy,
+                                                                        lag_lines=()))
+    assert simulate.lag_buckets(whole_line) == (kind.sizes.n_long,)
     short = lambda q: predict_jit(q, cond, sig, kind, TS)
-    monkeypatch.setattr(simulate, "LAG_BUCKETS", ())
-    whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    whole = lambda q: predict_jit(q, cond, sig, whole_line, TS)
     for lag in (0.0, b, b + 0.5, b + 1, -b + 0.5, -b, -b - 0.5):  # tau_ve - tau_vi
         q = p.replace(tau_vi=0.1 + max(-lag, 0) * TS, tau_ve=0.1 + max(lag, 0) * TS)
         a, w = short(q), whole(q)
@@ -101,22 +99,21 @@ def test_short_lag_line_equals_the_whole_line(monkeypatch):
         assert rel(a.delta, np.asarray(w.delta)) < 1e-12, lag
 
 
-def test_short_register_equals_the_whole_register(monkeypatch):
+def test_short_register_equals_the_whole_register():
     """The estimator on the shortest register that holds the member's preview points
     (the simulation's response registers) gives the whole register's prediction: at
     each register's last admissible point (the fractional point on its last entry),
     just past it, on the grid, and with a relative delay beyond the short lag line
     (the whole register, its core covariance extended from the short one)."""
     p, cond, sig, kind = setup("A14", N)
-    short_line = simulate.lag_buckets(kind.sizes)[0]
-    registers = [nb for nb, _ in simulate.register_sizes(kind.sizes, short_line)]
+    short_line = simulate.lag_buckets(kind)[0]
+    registers = [nb for nb, _ in simulate.register_sizes(kind, short_line)]
     assert len(registers) > 2
-    # Called before the patch, so compiled with the registers (see above).
-    predict_jit(p, cond, sig, kind, TS)
+    whole_register = dataclasses.replace(kind, strategy=dataclasses.replace(
+        kind.strategy, response_registers=1))
+    assert len(simulate.register_sizes(whole_register, short_line)) == 1
     short = lambda q: predict_jit(q, cond, sig, kind, TS)
-    monkeypatch.setattr(simulate, "RESPONSE_REGISTERS", 1)
-    assert len(simulate.register_sizes(kind.sizes, short_line)) == 1
-    whole = jax.jit(lambda q: predict(q, cond, sig, kind, TS))
+    whole = lambda q: predict_jit(q, cond, sig, whole_register, TS)
     cases = [{"T_p": (nb - 3 + 0.4) * TS} for nb in registers[:-1]]
     cases += [{"T_p": (nb - 2) * TS} for nb in registers[:-1]]
     cases += [{"T_p": 0.5, "tau_vi": 0.1, "tau_ve": 0.25},
@@ -134,8 +131,8 @@ def test_members_take_the_shortest_responses_that_hold_them(trial):
     its relative delay fits that line (a trial without target, whose register is empty,
     included), else the longer lag line with the whole register."""
     kind = setup(trial, N)[3]
-    lengths = simulate.lag_buckets(kind.sizes)
-    registers = simulate.register_sizes(kind.sizes, lengths[0])
+    lengths = simulate.lag_buckets(kind)
+    registers = simulate.register_sizes(kind, lengths[0])
     pick = lambda n_p, lag: int(simulate.response_branch(registers, lengths, n_p, lag))
     n_ps = [nb - 3 for nb, _ in registers] if kind.sizes.n_reg else [10]
     for i, n_p in enumerate(n_ps):

@@ -1,0 +1,195 @@
+"""Derivatives of the prediction on the production path (``predict_experiment``:
+trials of a group one after the other by ``lax.map``, each member's own switch
+branches): forward mode (``prediction_jacobian``) against finite differences and
+against reverse mode, on a trial of each kind and vehicle, on and off the sample grid;
+infeasible members in a population. The programs are shared: one population Jacobian
+(``jacobian_population``), one population prediction for the finite differences, one
+gradient."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import TS, forcing
+
+import jaxdriver as jd
+from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS, Experiment, TrialData
+
+# A trial of each kind for each vehicle: no target, target without preview, preview.
+NAMES = ("A3", "A10", "A6", "A13", "A7", "A14")
+N = 400
+GRID = ("tau_vi", "tau_ve", "T_t", "T_p")  # delays: a kink at each sample (MODEL.md §9)
+OFF_GRID = {"tau_vi": 0.1637, "tau_ve": 0.1862, "T_p": 0.8476}
+STEP = 1e-5  # relative step of the finite differences
+
+
+@functools.cache
+def experiment():
+    exp = Experiment(TS, {n: TrialData(TRIALS[n], **{k: forcing(n, N)[k] for k in
+                                                     ("f_t", "f_v", "f_v_dot", "f_w")})
+                          for n in NAMES})
+    prepared = jd.prepare(exp)
+    assert len(prepared.groups) == 3
+    return prepared
+
+
+def member(off_grid: bool):
+    params = jd.simulate.params_by_vehicle(TABLE5, ("fast", "slow"))
+    if off_grid:
+        params = {v: p.replace(**OFF_GRID, T_t=-0.5531 if v == "slow" else 0.0)
+                  for v, p in params.items()}
+    return params
+
+
+def stack(members):
+    return jax.tree.map(lambda *x: jnp.stack(x), *members)
+
+
+def direction(params, off_grid: bool, seed: int):
+    """A random direction in the columns' space, scaled to each parameter; on the grid
+    the delays only move up, into the cell whose derivative the model gives."""
+    columns = jd.parameter_columns(params)
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=len(columns))
+    for j, (name, vehicle) in enumerate(columns):
+        x = float(getattr(params[vehicle or "slow"], name))
+        v[j] *= max(abs(x), 0.01)
+        if not off_grid and name in GRID:
+            v[j] = abs(v[j])
+    return columns, v
+
+
+def moved(params, columns, v, t):
+    """``params`` moved by ``t v``."""
+    out = dict(params)
+    for (name, vehicle), vj in zip(columns, v):
+        for u in out:
+            if vehicle in (None, u):
+                out[u] = out[u].replace(**{name: float(getattr(out[u], name)) + t * vj})
+    return out
+
+
+@functools.cache
+def cases():
+    """Both members' predictions and Jacobians beside two infeasible members
+    (q_delta = NaN: a broken member; q_delta = 0: the LQR has no solution), and the
+    finite-difference predictions along one random direction for each good member."""
+    prepared = experiment()
+    good = [member(False), member(True)]
+    bad = [{v: p.replace(q_delta=np.nan) for v, p in good[0].items()},
+           {v: p.replace(q_delta=0.0) for v, p in good[0].items()}]
+    preds, jacs = jd.jacobian_population(stack(good + bad), prepared)
+    directions = [direction(g, off, seed=i) for i, (g, off) in
+                  enumerate(zip(good, (False, True)))]
+    steps = [(0.0, STEP, 2 * STEP), (STEP, -STEP)]  # one-sided on the grid, else central
+    shifted = [moved(g, c, v, t) for g, (c, v), ts in zip(good, directions, steps)
+               for t in ts]
+    # Each delay a hair below and above its grid value, and a tenth of a sample up.
+    grid = [{u: p.replace(**{name: float(getattr(p, name)) + d}) for u, p in good[0].items()}
+            for name in GRID for d in (-1e-9, 1e-9, 0.1 * TS)]
+    fd_preds = jd.predict_population(stack(shifted + grid), prepared)
+    return good, directions, preds, jacs, fd_preds
+
+
+def test_continuous_across_grid_points():
+    """The prediction is continuous in each delay at a grid point (MODEL.md §9), and a
+    tenth of a sample moves it visibly (the parameter acts)."""
+    _, _, preds, _, fd = cases()
+    for k, name in enumerate(GRID):
+        for n in NAMES:
+            at = np.asarray(preds[n].delta[0])
+            below, above, moved_ = (np.asarray(fd[n].delta[5 + 3 * k + i]) for i in range(3))
+            scale = np.abs(at).max()
+            assert np.abs(above - below).max() < 1e-5 * scale, (name, n)
+            assert np.abs(at - below).max() < 1e-5 * scale, (name, n)
+            acts = np.abs(moved_ - at).max() > 1e-4 * scale
+            # T_t and T_p act on trials with preview only (MODEL.md §5).
+            assert acts == (name in ("tau_vi", "tau_ve") or TRIALS[n].uses_preview), (name, n)
+
+
+@pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
+def test_jacobian_matches_finite_differences(off_grid):
+    good, directions, preds, jacs, fd = cases()
+    i = int(off_grid)
+    columns, v = directions[i]
+    assert columns == jd.parameter_columns(good[i])
+    assert len(columns) == len(PARAM_NAMES) + 2  # q_delta and T_t per vehicle
+    for name in NAMES:
+        delta = lambda m, name=name: np.asarray(fd[name].delta[m])
+        if off_grid:
+            slope = (delta(3) - delta(4)) / (2 * STEP)
+        else:
+            slope = (-3 * delta(0) + 4 * delta(1) - delta(2)) / (2 * STEP)
+        assert bool(preds[name].ok[i])
+        Jv = np.asarray(jacs[name][i]) @ v
+        assert np.abs(slope).max() > 0
+        err = np.abs(Jv - slope).max() / np.abs(slope).max()
+        assert err < 1e-6, (name, err)
+
+
+@pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
+def test_forward_mode_equals_reverse_mode(off_grid):
+    """``w' (J v) = (J' w)' v``, the gradient by reverse mode (the transposed tangent
+    solves) against the Jacobian by forward mode."""
+    good, directions, _, jacs, _ = cases()
+    i = int(off_grid)
+    columns, v = directions[i]
+    prepared = experiment()
+    rng = np.random.default_rng(7)
+    w = {n: jnp.asarray(rng.normal(size=N)) for n in NAMES}
+    loss = lambda q: sum(jnp.sum(w[n] * pred.delta)
+                         for n, pred in jd.predict_experiment(q, prepared).items())
+    grad = gradient(loss)(good[i])
+    g = np.array([sum(float(getattr(grad[u], name)) for u in grad if vehicle in (None, u))
+                  for name, vehicle in columns])
+    forward = sum(float(np.asarray(w[n]) @ (np.asarray(jacs[n][i]) @ v)) for n in NAMES)
+    reverse = float(g @ v)
+    assert abs(forward - reverse) <= 1e-10 * abs(reverse), (forward, reverse)
+
+
+@functools.cache
+def gradient(loss):
+    return jax.jit(jax.grad(loss))
+
+
+def test_jacobian_equals_the_jvps_of_its_columns():
+    """One column of the batched-tangent Jacobian against a plain ``jax.jvp`` of
+    ``predict_experiment`` along that column (a shared parameter moves both vehicles;
+    q_delta of one vehicle moves only its trials)."""
+    good, _, _, jacs, _ = cases()
+    prepared = experiment()
+    columns = jd.parameter_columns(good[1])
+    jvp = jax.jit(lambda q, t: jax.jvp(lambda x: {n: p.delta for n, p in
+                                                  jd.predict_experiment(x, prepared).items()},
+                                       (q,), (t,))[1])
+    for col in (("q_delta", "fast"), ("tau_ve", None)):
+        j = columns.index(col)
+        name, vehicle = col
+        tangent = {u: jax.tree.map(jnp.zeros_like, p).replace(
+            **{name: float(vehicle in (None, u))}) for u, p in good[1].items()}
+        dy = jvp(good[1], tangent)
+        for n in NAMES:
+            column, plain = np.asarray(jacs[n][1][:, j]), np.asarray(dy[n])
+            assert np.abs(plain - column).max() <= 1e-12 * np.abs(plain).max(), (col, n)
+            moves = vehicle is None or TRIALS[n].vehicle_name == vehicle
+            assert (np.abs(plain).max() > 0) == moves, (col, n)
+
+
+def test_infeasible_members_are_flagged_and_have_finite_zero_jacobians():
+    _, _, preds, jacs, _ = cases()
+    for n in NAMES:
+        assert list(np.asarray(preds[n].ok)) == [True, True, False, False]
+        J = np.asarray(jacs[n])
+        assert np.all(np.isfinite(J)) and np.all(np.isfinite(np.asarray(preds[n].delta)))
+        assert np.all(J[2:] == 0.0)
+        assert np.abs(J[0]).max() > 0
+
+
+def test_parameter_columns():
+    cols = jd.parameter_columns(("slow", "fast"), ("q_delta", "W", "T_t"))
+    assert cols == (("q_delta", "fast"), ("q_delta", "slow"), ("W", None), ("T_t", "fast"),
+                    ("T_t", "slow"))
+    with pytest.raises(ValueError, match="unknown parameter"):
+        jd.parameter_columns(("fast",), ("q_delta", "tau"))
