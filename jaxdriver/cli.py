@@ -1,4 +1,6 @@
-"""The ``jaxdriver`` command.
+"""jaxdriver: predict how a human driver steers, from Nash & Cole's driver model with
+sensory dynamics (optimal control and Kalman filtering through vision, canals and
+otoliths), in JAX.
 
     jaxdriver demo [--out DIR] [--seed N] [--trials A1,A7]   the built-in study
     jaxdriver generate OUT_DIR [--params P.json] [--trials A1,A7] [--seed N]
@@ -174,43 +176,74 @@ def cmd_demo(args) -> None:
               f"bound {bj[name]['vaf_val']:6.2f} %")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jaxdriver", description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default after its help, unless the help names it already."""
 
-    g = sub.add_parser("generate", help="write a synthetic experiment directory")
-    g.add_argument("out_dir", type=Path)
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None:
+            return text
+        return super()._get_help_string(action)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    fmt = _Help
+    ap = argparse.ArgumentParser(
+        prog="jaxdriver", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=" ".join(__doc__.split("\n\n")[0].split()),
+        epilog="Each command writes nothing on bad input: one line naming the file and the "
+               "problem, exit status 2. 'jaxdriver COMMAND --help' describes a command.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add = lambda name, **kw: sub.add_parser(name, formatter_class=fmt, **kw)
+
+    g = add("generate", help="write a synthetic experiment directory")
+    g.add_argument("out_dir", type=Path, help="experiment directory to write")
     g.add_argument("--params", type=Path, help="parameter file (default: Table 5)")
     g.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="seed of the forcing and the noise")
     g.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
     g.add_argument("--Ts", type=_positive, default=TS_DEFAULT, help="sample time, s")
     g.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="driver noise in the steering (default: on)")
     g.set_defaults(func=cmd_generate)
 
-    s = sub.add_parser("simulate", help="noise-free model prediction of an experiment")
-    s.add_argument("exp_dir", type=Path)
-    s.add_argument("--params", type=Path, required=True)
-    s.add_argument("--out", type=Path, required=True)
-    s.add_argument("--Ts", type=_positive, help="simulate at this multiple of the data's Ts")
+    s = add("simulate", help="noise-free model prediction of an experiment")
+    s.add_argument("exp_dir", type=Path, help="experiment directory")
+    s.add_argument("--params", type=Path, required=True, help="parameter file (JSON)")
+    s.add_argument("--out", type=Path, required=True, help="output directory")
+    s.add_argument("--Ts", type=_positive,
+                   help="sample time in s, a multiple of the data's (default: the data's)")
     s.set_defaults(func=cmd_simulate)
 
-    b = sub.add_parser("bj", help="Box-Jenkins identification of each trial")
-    b.add_argument("exp_dir", type=Path)
-    b.add_argument("--out", type=Path, required=True)
+    b = add("bj", help="Box-Jenkins identification of each trial")
+    b.add_argument("exp_dir", type=Path, help="experiment directory")
+    b.add_argument("--out", type=Path, required=True, help="output directory")
     b.set_defaults(func=cmd_bj)
 
-    d = sub.add_parser("demo", help="run the built-in study on synthetic data")
-    d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"))
-    d.add_argument("--seed", type=int, default=0)
+    d = add("demo", help="run the built-in study on synthetic data")
+    d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"),
+                   help="output directory")
+    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic experiment")
     d.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
     d.set_defaults(func=cmd_demo)
     return ap
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxdriver")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from jaxdriver.cpu import configure_cpu
+
+    configure_cpu()  # both cores for populations; before JAX's backend starts
     _enable_compilation_cache()
     try:
         args.func(args)

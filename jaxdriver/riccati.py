@@ -9,40 +9,19 @@ One equation form serves both the LQR and the Kalman filter:
   so a measurement of zero precision costs nothing), ``H = Gamma Q Gamma'``;
   ``X`` is the one-step prediction covariance.
 
-The solve is jit/vmap-able; gradients come from the implicit function theorem (one
-Stein equation solved by Smith doubling), never from unrolling the iteration. A solve
-that fails returns ``ok = False`` and a finite ``X`` so that one bad member does not
-poison a vmapped batch.
+The solve is jit/vmap-able. Derivatives come from the implicit function theorem, never
+from unrolling the iteration: the solves are ``custom_jvp`` functions whose tangents
+solve a Stein equation through ``lax.custom_linear_solve``, so forward mode (``jvp``,
+``jacfwd``) works and reverse mode (``grad``) comes by transposition. A solve that
+fails returns ``ok = False``, a finite ``X`` and zero tangents, so that one bad member
+does not poison a batch.
 
-The driver's filter (lqg.filter_covariance) solves its DARE on the core state only
-(on a preview trial the plant and the measured part of the register, at most 154 states
-instead of 216), the lag line coming from Riccati steps. Its first doubling steps run
-on the factor of the low-rank process noise (``solve_dare_factored``); once the
-horizon has flushed the shift lines, the doubled matrix ``A_k = U V'`` has low rank and
-the rest is an exact ``r x r`` DARE (``_low_rank_finish``), tried only where the factor
-reproduces ``A_k`` to rounding (else the dense steps go on). On the preview core
-(n = 123, one core, Table 5, a slow day) the step-by-step low-rank doubling that came
-before took the DARE from ~22 to ~15 ms (a normal day); the reduction to the small DARE
-from 62 to 32 ms, and with the factor's scale in ``U`` rounding-level perturbations of
-the data move the solution less than they moved the step-by-step one's (up to 7e-12
-against 3e-11, relative, on the search-box sample of the tests; dense doubling 2e-12).
-Measured on the whole-state DARE and not taken (preview trial, n = 216, one core, 111 ms):
-the same doubling in numpy/OpenBLAS, 72 ms, but a host callback in the hot path (the
-products now go to OpenBLAS one at a time instead, ``jaxdriver.blas``);
-float32 doubling, 6e-6 relative error before any refinement; and finishing on a small
-DARE in the slow subspace (G and H projected on it as well), 65 ms, but with an
-orthonormal basis of that subspace it amplifies rounding about 1000x on ill-conditioned
-parameter sets, which ``test_driver_plant_filter_is_stable_across_the_search_box``
-rejects; a basis of the doubled matrix's own columns (interpolative decomposition) was
-stable but gained little. Measured on the preview core and not taken: the low-rank steps
-with ``W_k^-1`` by Woodbury from the first one's LU (``O(r^3)`` a step), 12.7 -> 10.0 ms,
-but rounding-level perturbations then moved the solution up to ~6e-11 instead of ~3e-12
-(dense doubling: ~4e-13).
-Measured and not taken: solves without ``jnp.linalg.solve``'s per-row pivot loop (the
-permutation from LAPACK's pivots by pointer jumping, commit 0ecc223) in the doubling, the
-filter and the gains: a population of 20 over the 14 trials, per member, median of five
-runs 442 -> 424 ms (4 %; two processes each, alternated, slow machine), for 8-21 % more
-compile at the tests' optimisation level.
+The driver's filter (``lqg.filter_covariance``) solves its DARE on the core state only.
+Its first doubling steps run on the factor of the low-rank process noise
+(``solve_dare_factored``); once the horizon has flushed the shift lines, the doubled
+matrix ``A_k = U V'`` has low rank and the rest is an exact ``r x r`` DARE
+(``_low_rank_finish``), tried only where the factor reproduces ``A_k`` to rounding.
+Measurements and the alternatives tried: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -63,16 +42,13 @@ RESIDUAL_RTOL = 1e-8
 # Rank of A_k in the last doubling steps (``_low_rank_finish``; at most n / 3) and
 # how closely the low-rank factor must reproduce A_k (relative, Frobenius): to
 # rounding. Below MIN_LOW_RANK columns the factor does not fit the driver's filter
-# (~25 modes left), so smaller systems double densely throughout. On 48 parameter
-# sets across the search box, every register length: rank 40 fits at the first try
-# for 92-100 % of them, and at the second (one dense step later) for all. (With the
-# step-by-step low-rank doubling, rank 32 was ~5 % faster on the preview filter, but
-# moved its solution by up to 1e-11, relative, where 40 moved it by ~1e-12.)
+# (~25 modes left), so smaller systems double densely throughout. Rank 40 fits at the
+# first or second try across the search box (tests/test_riccati.py).
 LOW_RANK = 40
 MIN_LOW_RANK = 25
 LOW_RANK_RTOL = 1e-13
 SMITH_ITERS = 48  # Stein solve: rho(Ac)^(2^k) -> 0
-SMITH_RTOL = 1e-14  # adjoint Stein solve: stop when a step adds less than this
+SMITH_RTOL = 1e-14  # Stein solve: stop once |Ac^(2^k)|_F^2 is below this
 
 
 class RiccatiSolution(NamedTuple):

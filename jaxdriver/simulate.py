@@ -18,22 +18,7 @@ Markov sequences are summed into one look-ahead filter before convolving; the fi
 ``N_p`` samples, where part of the preview window lies before the driver's first
 measurement, are corrected exactly by an equivalent initial estimator state.
 
-Measured and not taken: dividing on the transform's grid instead of the power series
-(``c = IDFT(DFT(e) / DFT(1 - l))``, about five fewer long transforms a trial). The cyclic
-quotient equals the causal one only where the sequences decay within the transform,
-and ``l`` does not: the heading and the lateral position integrate the command (a
-double pole at ``z = 1`` in the world's responses), so ``l`` truncated at N is far from
-its whole series. The last samples of the cyclic quotient came out O(1) relative to
-its peak (A1, A7, A10, A14; two parameter sets; N = 1,500 and 12,000), and at
-N = 1,500 the prediction was off the dense reference by 100 %.
-Measured and not taken: the quotient from the first 4,096 coefficients of ``1 / (1 - l)``
-alone (where their last half had decayed below 1e-13 of the peak; else the power
-series). That inverse is the closed loop's response and decays at the controller's rate:
-on the benchmark's population to rounding (~3e-15 of its peak) within ~2,000 samples (the
-first trial of each kind, 7-8 members). One product of length ~N then replaces the
-Newton steps to N/2 and three products: 3.1 -> 1.7 ms for the division alone, one core,
-but a trial without target was no faster in place (best of seven, 15.8 against 16.2 ms)
-nor a population of 20 on both devices (308 against 309 ms per member, best of five).
+Measurements and the alternatives tried: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -818,19 +803,11 @@ def map_population(fn, params, *args, batch_size: int = 1):
     """``fn(member, *args)`` for each member of a population (``params`` with a leading
     population axis on every leaf), results stacked along axis 0.
 
-    The population is split evenly over the local devices (on the CPU one per core,
-    which ``jaxdriver`` sets up at import); on each device members run one at a time,
+    The population is split evenly over the local devices (on the CPU one per core
+    after ``jaxdriver.configure_cpu()``); on each device members run one at a time,
     or ``batch_size`` at a time vmapped. One at a time is the default: vmapped, a
     ``while_loop`` runs every member to the slowest one's iteration count and a ``cond``
-    runs both branches (see ``predict_experiment``). Measured and not taken: batches
-    whose choices were made uniform (a custom batching rule taking the batch's longest
-    register and lag line, and one doubling path for all; exact to 1e-12), so that
-    each switch and cond ran one branch: still no faster. Population of 16 on both
-    devices, the 14 trials, best of five runs in one process: 112.8 ms per member one
-    at a time, 115.1 in pairs; in another, best of four, 113.8 against 125.7 in fours.
-    Four devices on the two cores instead of two: no clear difference (five alternated
-    pairs of processes, best per member 108-206 ms against 131-200; the machine drifted
-    2x meanwhile).
+    runs both branches (see ``predict_experiment``).
     ``args`` are shared by all members. Pure: jit and grad apply.
     """
     size = jax.tree.leaves(params)[0].shape[0]

@@ -193,3 +193,13 @@ def test_parameter_columns():
                     ("T_t", "slow"))
     with pytest.raises(ValueError, match="unknown parameter"):
         jd.parameter_columns(("fast",), ("q_delta", "tau"))
+
+
+def test_population_verbs_compile_once():
+    """A second call with the same shapes reuses the compiled program."""
+    good, _, _, _, _ = cases()
+    before = jd.predict_population._cache_size()
+    pop = stack([good[1]] * 17)
+    jd.predict_population(pop, experiment())
+    jd.predict_population(jax.tree.map(lambda x: x * 1.01, pop), experiment())
+    assert jd.predict_population._cache_size() == before + 1
