@@ -45,7 +45,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jaxdriver  # noqa: E402, F401  (first: thread settings before scipy loads)
+import jaxdriver  # noqa: E402
+
+jaxdriver.configure_cpu()  # a JAX device per core, single-threaded kernels
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))

@@ -234,14 +234,3 @@ def test_command_keeps_compiled_programs_on_disk(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "Error" not in run.stderr, run.stderr  # JAX only warns when the cache fails
     assert any(f.name.startswith("jit_") for f in cache.iterdir())
-
-
-@pytest.mark.parametrize("value", ["false", "0"])
-def test_import_refuses_the_cpu_runtime_without_thunks(value):
-    """That runtime computed wrong whole-experiment predictions (jaxdriver/__init__.py):
-    importing jaxdriver under it stops with one line that names the flag."""
-    env = {**os.environ, "XLA_FLAGS": f"--xla_cpu_use_thunk_runtime={value}"}
-    run = subprocess.run([sys.executable, "-c", "import jaxdriver"], env=env,
-                         capture_output=True, text=True, check=False)
-    assert run.returncode != 0
-    assert "--xla_cpu_use_thunk_runtime=false" in run.stderr.strip().splitlines()[-1]

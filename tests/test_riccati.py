@@ -148,7 +148,10 @@ def test_filter_by_channels_equals_the_dare_on_the_whole_state(trial):
         P, ok = jax.jit(filter_covariance, static_argnums=1)(model, kind.sizes)
         assert bool(ok) and bool(sol.ok)
         live = np.ix_(*(live_states(model, kind.sizes),) * 2)
-        assert rel(np.asarray(P)[live], np.asarray(sol.X)[live]) < 1e-11
+        # Two routes to one covariance through ill-conditioned DAREs (rho(Ac) up to
+        # ~0.9999): rounding amplified by ~1/(1 - rho^2) ~ 1e4 puts them ~1e-12 apart,
+        # up to 1.2e-11 on one machine of CI's kind; the bound has a margin of 4 over it.
+        assert rel(np.asarray(P)[live], np.asarray(sol.X)[live]) < 5e-11
     assert firsts == {True, False}
 
 
@@ -358,8 +361,8 @@ def test_low_rank_finish_equals_the_dense_doubling():
             assert np.linalg.norm(np.asarray(Xp[i] - X[i])) < 2e-11 * scale
 
 
-def test_adjoint_stein_low_rank_finish_equals_smith_doubling():
-    """The adjoint's Stein equation ``L = Ac L Ac' + Q`` (``solve_stein`` with ``rtol``)
+def test_stein_low_rank_finish_equals_smith_doubling():
+    """The Stein equation ``L = Ac L Ac' + Q`` of the DARE's tangents (``solve_stein``)
     on the preview filter's closed loop (rho ~ 0.99988), for parameter sets across the
     search box: the doubled ``Ac^(2^k)`` fits its low-rank factor, so the r x r finish
     runs, and the solution is dense Smith doubling's (numpy, 60 steps) with a residual
@@ -378,7 +381,7 @@ def test_adjoint_stein_low_rank_finish_equals_smith_doubling():
         Ac = riccati.closed_loop(solve_dare_factored(A, G, L).X, A, G)
         Ak = jnp.linalg.matrix_power(Ac, 2**k_switch)
         fits = riccati._low_rank_factor(Ak, riccati._finish_rank(Ac.shape[0]))[2]
-        return Ac, riccati.solve_stein(Ac, jnp.asarray(Q), rtol=riccati.SMITH_RTOL), fits
+        return Ac, riccati.solve_stein(Ac, jnp.asarray(Q)), fits
 
     for i in range(3):
         Ac, Lam, fits = map(np.asarray, run(jax.tree.map(lambda x: x[i], pop)))

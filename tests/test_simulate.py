@@ -34,7 +34,6 @@ from jaxdriver.simulate import (
     _target_terms,
     map_population,
     markov_sequence,
-    predict,
     series_inverse,
     series_quotient,
     trial_signals,
