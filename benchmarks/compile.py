@@ -2,7 +2,8 @@
 (b), its Jacobian (g, forward mode, 11 parameters = 13 columns) and the gradient of a
 scalar loss (d), each in a fresh process with no compilation cache, for each
 estimator strategy (``FAST``, ``LEAN``), with the warm run time of each program.
-14 trials x 120 s at Ts = 0.01, Table 5 parameters, one JAX device.
+14 trials x 120 s at Ts = 0.01 (``forward.py``'s forcing and set-up), Table 5
+parameters.
 
     python benchmarks/compile.py [--quick] [--programs b,g,d] [--strategies fast,lean]
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -24,17 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = r"""
 import json, sys, time
 import jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, sys.argv[4])
+from forward import experiment  # its set-up: configure_cpu, the benchmark's forcing
 import jaxdriver as jd
 program, strategy, duration = sys.argv[1], sys.argv[2], float(sys.argv[3])
-from jaxdriver.experiment import TRIALS, Experiment, TrialData
-from jaxdriver.forcing import generate_forcing
-n = round(duration / 0.01)
-key = jax.random.PRNGKey(0)
-trials = {}
-for name, spec in TRIALS.items():
-    f = generate_forcing(jax.random.fold_in(key, int(name[1:])), spec, n, 0.01)
-    trials[name] = TrialData(spec, *(np.asarray(x) for x in (f.f_t, f.f_v, f.f_w, f.f_v_dot)))
-prepared = jd.prepare(Experiment(0.01, trials), strategy=getattr(jd, strategy.upper()))
+exp = experiment(duration, 0.01)
+trials, n = exp.trials, round(duration / 0.01)
+prepared = jd.prepare(exp, strategy=getattr(jd, strategy.upper()))
 params = jd.simulate.params_by_vehicle(jd.TABLE5, prepared.vehicles)
 if program == "b":
     fn = lambda: jd.predict_experiment(params, prepared)
@@ -55,20 +53,10 @@ print(json.dumps({"first_call_s": first, "run_s": min(runs), "compile_s": first 
 
 
 def measure(program: str, strategy: str, duration: float) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, program, strategy, str(duration)],
-                         capture_output=True, text=True, check=True,
-                         env={"JAX_COMPILATION_CACHE_DIR": "", **_env()})
+    out = subprocess.run([sys.executable, "-c", CHILD, program, strategy, str(duration),
+                          str(ROOT / "benchmarks")], capture_output=True, text=True,
+                         check=True, env={**os.environ, "JAX_COMPILATION_CACHE_DIR": ""})
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _env():
-    import os
-
-    env = dict(os.environ)
-    flags = env.get("XLA_FLAGS", "")
-    env["XLA_FLAGS"] = (flags + " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-                        ).strip()
-    return env
 
 
 def main():

@@ -293,14 +293,14 @@ def _tangent(sol: RiccatiSolution, A, G, dA, dG, dH):
     fixed point's tangent solves ``dX = Ac' dX Ac + dF`` (``Ac = closed_loop``, ``dF``
     the map's tangent at fixed ``X``). Zero where the solve failed."""
     X, ok = sol
-    # A failed solve's data may be NaN and its Ac unstable: the tangent (and, transposed,
-    # the cotangent) then runs on zeros instead, finite.
+    # A failed solve's data may be NaN and its Ac unstable: its tangent (and, transposed,
+    # its cotangent) runs on zero data instead (X is zero there already), so Ac = 0
+    # and dX = 0, finite.
     A, G = (jnp.where(ok, M, 0.0) for M in (A, G))
     _, dF = jax.jvp(lambda a, g, h: riccati_map(X, a, g, h), (A, G, jnp.zeros_like(X)),
                     (dA, dG, dH))
-    Ac = jnp.where(ok, closed_loop(X, A, G), 0.0)
-    dX = _stein_linear_solve(Ac.T, jnp.where(ok, 0.5 * (dF + dF.T), 0.0))
-    return RiccatiSolution(jnp.where(ok, dX, 0.0), _no_tangent(ok))
+    dX = _stein_linear_solve(closed_loop(X, A, G).T, jnp.where(ok, 0.5 * (dF + dF.T), 0.0))
+    return RiccatiSolution(dX, _no_tangent(ok))
 
 
 def _no_tangent(x):
