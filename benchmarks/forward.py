@@ -21,7 +21,7 @@ Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens 
 trials and the population for a smoke run.
 
 The baseline runs in a child process with OpenBLAS's default threads (both cores for
-scipy's LAPACK), jaxdriver here with its own settings (single-threaded kernels, one
+scipy's LAPACK), jaxdriver here with its own settings (single-threaded OpenBLAS, one
 JAX device per core); the child gets the same forcing signals.
 """
 
@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 
 import jaxdriver  # noqa: E402
 
-jaxdriver.configure_cpu()  # a JAX device per core, single-threaded kernels
+jaxdriver.configure_cpu()  # a JAX device per core, single-threaded OpenBLAS
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))

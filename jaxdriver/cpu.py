@@ -1,5 +1,5 @@
 """CPU set-up for population work: one JAX device per usable core, single-threaded
-kernels. An explicit call, never made at import (the CLI makes it)."""
+OpenBLAS. An explicit call, never made at import (the CLI makes it)."""
 
 from __future__ import annotations
 
@@ -8,12 +8,6 @@ import os
 from pathlib import Path
 
 import jax
-
-# Flags and the values configure_cpu sets where the user has set none.
-_XLA_FLAGS = {
-    "xla_cpu_multi_thread_eigen": "false",
-}
-
 
 def usable_cpus() -> int:
     """CPUs this process may use: its affinity mask, capped by a cgroup CPU quota
@@ -49,14 +43,15 @@ def configure_cpu(devices: int | None = None) -> int:
     (``map_population`` splits it over the JAX devices).
 
     - ``devices`` JAX CPU devices (default ``usable_cpus()``);
-    - XLA's Eigen kernels single-threaded (``--xla_cpu_multi_thread_eigen=false``): each
-      device then keeps to its core;
     - OpenBLAS (scipy's, which jaxlib's LAPACK calls use) single-threaded: its idle
       worker threads spin and would take the other cores.
 
-    The device count and the XLA flags take effect only before JAX's CPU backend starts
-    (the first computation): call this right after ``import jaxdriver``. A device count
-    or flag the user set (``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``) is left as it is.
+    XLA's Eigen kernels stay multi-threaded: with ``--xla_cpu_multi_thread_eigen=false``
+    XLA's compiler crashed (SIGSEGV) on the Jacobian of a 3-group experiment (jax
+    0.9.2; docs/performance.md). The device count takes effect only before JAX's CPU
+    backend starts (the first computation): call this right after ``import jaxdriver``.
+    A device count the user set (``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES``) is left as it
+    is.
     Without this call the package computes the same results, on one device.
 
     Returns the number of JAX devices the process will have.
@@ -65,8 +60,6 @@ def configure_cpu(devices: int | None = None) -> int:
 
     threadpoolctl.threadpool_limits(1, user_api="blas")
     flags = os.environ.get("XLA_FLAGS", "")
-    added = [f"--{k}={v}" for k, v in _XLA_FLAGS.items() if k not in flags]
-    os.environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
     user_set = ("xla_force_host_platform_device_count" in flags
                 or "JAX_NUM_CPU_DEVICES" in os.environ)
     if not user_set:

@@ -1,5 +1,5 @@
 """Loaded by pytest before any test module: the XLA flags and jaxdriver's CPU set-up (one
-JAX device per core, single-threaded kernels) must precede JAX's backend start."""
+JAX device per core, single-threaded OpenBLAS) must precede JAX's backend start."""
 
 import os
 

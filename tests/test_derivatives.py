@@ -17,11 +17,6 @@ from helpers import TS, forcing
 import jaxdriver as jd
 from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS, Experiment, TrialData
 
-# The Jacobian of this 6-trial, 3-group experiment crashed XLA's compiler (SIGSEGV, jax
-# 0.9.2, 2026-12-21) before the tests that use it could run; until that is resolved
-# (issue 33) they are skipped, not passed.
-segfaults = pytest.mark.skip(reason="prediction_jacobian of a 3-group experiment "
-                             "segfaults in XLA's compile (jax 0.9.2); issue 33")
 
 # A trial of each kind for each vehicle: no target, target without preview, preview.
 NAMES = ("A3", "A10", "A6", "A13", "A7", "A14")
@@ -99,7 +94,6 @@ def cases():
     return good, directions, preds, jacs, fd_preds
 
 
-@segfaults
 def test_continuous_across_grid_points():
     """The prediction is continuous in each delay at a grid point (MODEL.md §9), and a
     tenth of a sample moves it visibly (the parameter acts)."""
@@ -116,7 +110,6 @@ def test_continuous_across_grid_points():
             assert acts == (name in ("tau_vi", "tau_ve") or TRIALS[n].uses_preview), (name, n)
 
 
-@segfaults
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_jacobian_matches_finite_differences(off_grid):
     good, directions, preds, jacs, fd = cases()
@@ -137,7 +130,20 @@ def test_jacobian_matches_finite_differences(off_grid):
         assert err < 1e-6, (name, err)
 
 
-@segfaults
+@functools.cache
+def gradient():
+    """Weights ``w`` per trial and the compiled gradient of ``sum w' delta_sim``."""
+    prepared = experiment()
+    rng = np.random.default_rng(7)
+    w = {n: jnp.asarray(rng.normal(size=N)) for n in NAMES}
+    loss = lambda q: sum(jnp.sum(w[n] * pred.delta)
+                         for n, pred in jd.predict_experiment(q, prepared).items())
+    return w, jax.jit(jax.grad(loss))
+
+
+# Compiling this experiment's gradient aborted XLA (SIGABRT in the compile, jax 0.9.2,
+# tests' optimisation level, 2026-12-21): skipped, not passed, until resolved (issue 33).
+@pytest.mark.skip(reason="XLA aborts compiling the 3-group gradient (jax 0.9.2); issue 33")
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_forward_mode_equals_reverse_mode(off_grid):
     """``w' (J v) = (J' w)' v``, the gradient by reverse mode (the transposed tangent
@@ -145,12 +151,8 @@ def test_forward_mode_equals_reverse_mode(off_grid):
     good, directions, _, jacs, _ = cases()
     i = int(off_grid)
     columns, v = directions[i]
-    prepared = experiment()
-    rng = np.random.default_rng(7)
-    w = {n: jnp.asarray(rng.normal(size=N)) for n in NAMES}
-    loss = lambda q: sum(jnp.sum(w[n] * pred.delta)
-                         for n, pred in jd.predict_experiment(q, prepared).items())
-    grad = gradient(loss)(good[i])
+    w, grad_fn = gradient()
+    grad = grad_fn(good[i])
     g = np.array([sum(float(getattr(grad[u], name)) for u in grad if vehicle in (None, u))
                   for name, vehicle in columns])
     forward = sum(float(np.asarray(w[n]) @ (np.asarray(jacs[n][i]) @ v)) for n in NAMES)
@@ -158,12 +160,6 @@ def test_forward_mode_equals_reverse_mode(off_grid):
     assert abs(forward - reverse) <= 1e-10 * abs(reverse), (forward, reverse)
 
 
-@functools.cache
-def gradient(loss):
-    return jax.jit(jax.grad(loss))
-
-
-@segfaults
 def test_jacobian_equals_the_jvps_of_its_columns():
     """One column of the batched-tangent Jacobian against a plain ``jax.jvp`` of
     ``predict_experiment`` along that column (a shared parameter moves both vehicles;
@@ -187,7 +183,6 @@ def test_jacobian_equals_the_jvps_of_its_columns():
             assert (np.abs(plain).max() > 0) == moves, (col, n)
 
 
-@segfaults
 def test_infeasible_members_are_flagged_and_have_finite_zero_jacobians():
     _, _, preds, jacs, _ = cases()
     for n in NAMES:
@@ -206,7 +201,6 @@ def test_parameter_columns():
         jd.parameter_columns(("fast",), ("q_delta", "tau"))
 
 
-@segfaults
 def test_population_verbs_compile_once():
     """A second call with the same shapes reuses the compiled program."""
     good, _, _, _, _ = cases()
