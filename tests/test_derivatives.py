@@ -39,7 +39,7 @@ def experiment():
 def member(off_grid: bool):
     params = jd.simulate.params_by_vehicle(TABLE5, ("fast", "slow"))
     if off_grid:
-        params = {v: p.replace(**OFF_GRID, T_t=-0.5531 if v == "slow" else 0.0)
+        params = {v: p.replace(**OFF_GRID, T_t=-0.5531 if v == "slow" else -0.0331)
                   for v, p in params.items()}
     return params
 
@@ -204,8 +204,8 @@ def test_parameter_columns():
 def test_population_verbs_compile_once():
     """A second call with the same shapes reuses the compiled program."""
     good, _, _, _, _ = cases()
-    before = jd.predict_population._cache_size()
     pop = stack([good[1]] * 17)
     jd.predict_population(pop, experiment())
+    compiled = jd.predict_population._cache_size()
     jd.predict_population(jax.tree.map(lambda x: x * 1.01, pop), experiment())
-    assert jd.predict_population._cache_size() == before + 1
+    assert jd.predict_population._cache_size() == compiled
