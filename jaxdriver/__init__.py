@@ -18,6 +18,7 @@ from jaxdriver.experiment import (
     PARAM_NAMES,
     PER_VEHICLE,
     SEARCH_BOUNDS,
+    SYNTHETIC_DRIVERS,
     TABLE5,
     TRIALS,
     VEHICLES,
@@ -27,9 +28,19 @@ from jaxdriver.experiment import (
     TrialSpec,
     Vehicle,
 )
+from jaxdriver.identify import (
+    Objective,
+    SearchSpace,
+    make_objective,
+    population_cost,
+    population_residuals,
+    refine,
+    search,
+)
 from jaxdriver.io import InputError, load_experiment, load_params
 from jaxdriver.metrics import vaf
 from jaxdriver.plant import FAST, LEAN, Strategy
+from jaxdriver.procedure import PAPER_STEPS, Options, Step, identify_driver
 from jaxdriver.riccati import kalman_gain, lqr_gain, solve_dare
 from jaxdriver.simulate import (
     generate_experiment,
@@ -52,6 +63,7 @@ __all__ = [
     "PARAM_NAMES",
     "PER_VEHICLE",
     "SEARCH_BOUNDS",
+    "SYNTHETIC_DRIVERS",
     "TABLE5",
     "TRIALS",
     "VEHICLES",
@@ -59,6 +71,11 @@ __all__ = [
     "DriverParams",
     "Experiment",
     "InputError",
+    "Objective",
+    "Options",
+    "PAPER_STEPS",
+    "SearchSpace",
+    "Step",
     "Strategy",
     "TrialData",
     "TrialSpec",
@@ -68,14 +85,18 @@ __all__ = [
     "fit_box_jenkins_delays",
     "fit_trial",
     "generate_experiment",
+    "identify_driver",
     "jacobian_population",
     "kalman_gain",
     "load_experiment",
     "load_params",
     "lqr_gain",
+    "make_objective",
     "map_population",
     "noise_rms",
     "parameter_columns",
+    "population_cost",
+    "population_residuals",
     "predict",
     "predict_experiment",
     "predict_population",
@@ -83,6 +104,8 @@ __all__ = [
     "prediction_jacobian",
     "prepare",
     "prewhiten_filter",
+    "refine",
+    "search",
     "simulate_noisy",
     "solve_dare",
     "usable_cpus",

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxdriver import io
-from jaxdriver.experiment import TABLE5, TS_DEFAULT, Experiment
+from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5, TS_DEFAULT, Experiment
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 EXIT_INPUT = 2
@@ -60,8 +60,28 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _params(path) -> dict:
+def _params(path, driver: int | None = None) -> dict:
+    if path is not None and driver is not None:
+        raise io.InputError(f"{path}: give --params or --driver, not both")
+    if driver is not None:
+        return SYNTHETIC_DRIVERS[driver - 1]
     return TABLE5 if path is None else io.load_params(path)
+
+
+def _at_least(minimum: int):
+    def parse(text: str) -> int:
+        n = int(text)
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text}")
+        return n
+    return parse
+
+
+def _driver(text: str) -> int:
+    n = int(text)
+    if not 1 <= n <= len(SYNTHETIC_DRIVERS):
+        raise argparse.ArgumentTypeError(f"must be 1..{len(SYNTHETIC_DRIVERS)}, got {text}")
+    return n
 
 
 def _positive(text: str) -> float:
@@ -74,7 +94,7 @@ def _positive(text: str) -> float:
 def cmd_generate(args) -> None:
     from jaxdriver.simulate import generate_experiment
 
-    table = _params(args.params)
+    table = _params(args.params, getattr(args, "driver", None))
     trials = None if args.trials is None else [t.strip() for t in args.trials.split(",") if t]
     _log(f"generating {len(trials or range(14))} trial(s), {args.duration:g} s at Ts={args.Ts:g}"
          f" ({'with' if args.noise else 'without'} driver noise) ...")
@@ -157,6 +177,114 @@ def cmd_bj(args) -> None:
         print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {val} %")
 
 
+def _noise_models(exp: Experiment, exp_dir, bj_dir, out_dir) -> dict:
+    """Each trial's Box-Jenkins model: read from ``bj_dir`` (a ``jaxdriver bj``
+    output) or fitted now and written under ``out_dir / "boxjenkins"``."""
+    from jaxdriver.boxjenkins import BoxJenkinsModel, fit_trial, trial_delay_ranges
+
+    models, files, summary = {}, {}, {"Ts": exp.Ts, "trials": {}}
+    for name, trial in exp.trials.items():
+        if bj_dir is not None:
+            path = Path(bj_dir) / f"{name}.json"
+            try:
+                models[name] = BoxJenkinsModel.from_dict(io.read_json(path))
+            except (ValueError, TypeError, KeyError) as e:
+                raise io.InputError(f"{path}: not a Box-Jenkins model ({e})") from None
+            continue
+        _log(f"Box-Jenkins {name} ...")
+        forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
+        try:
+            model, entry = fit_trial(exp.time(name), trial.delta, forcing,
+                                     nk_range=trial_delay_ranges(exp.Ts, trial.spec.uses_preview))
+        except ValueError as e:
+            raise io.InputError(f"{exp_dir}: trial {name}: {e}") from None
+        models[name] = model
+        files[f"{name}.json"] = io.json_text(model.to_dict())
+        summary["trials"][name] = entry
+    if files:
+        files["summary.json"] = io.json_text(summary)
+        io.write_files(Path(out_dir) / "boxjenkins", files)
+    return models
+
+
+def _check_identifiable(exp: Experiment, path) -> None:
+    from jaxdriver.procedure import PAPER_STEPS
+
+    for name, trial in exp.trials.items():
+        if trial.delta is None or not np.any(trial.delta):
+            raise io.InputError(f"{path}: trial {name} has no measured 'delta' column")
+    for step in PAPER_STEPS:
+        if not set(step.trials) & set(exp.trials):
+            raise io.InputError(f"{path}: identification step {step.name} needs one of the "
+                                f"trials {', '.join(step.trials)}; the experiment has none")
+    if exp.Ts * exp.trials[next(iter(exp.trials))].n_samples < ID_WINDOW[1] - 1e-9:
+        raise io.InputError(f"{path}: trials must cover the identification window "
+                            f"{ID_WINDOW[0]:g}-{ID_WINDOW[1]:g} s")
+
+
+def _vaf_table(exp: Experiment, single: dict, separate: dict, bj_models: dict) -> dict:
+    """Per trial the VAF (eq. 14) on both windows of Box-Jenkins, separate and single
+    sets (Fig. 7, Table 4)."""
+    out = {}
+    for name, trial in exp.trials.items():
+        t = exp.time(name)
+        U = np.stack([trial.f_t, trial.f_v, trial.f_w], axis=1)
+        m = bj_models[name]
+        inputs = [i for i, x in enumerate((trial.f_t, trial.f_v, trial.f_w)) if np.any(x)]
+        bj_sim = m.simulate(U[:, inputs])
+        out[name] = {}
+        for label, sim in (("box_jenkins", bj_sim), ("separate", separate.get(name)),
+                           ("single", None if single is None else single.get(name))):
+            if sim is not None:
+                out[name][label] = _vaf_summary(t, trial.delta, np.asarray(sim))
+    return out
+
+
+def cmd_identify(args) -> None:
+    import jax
+
+    from jaxdriver.procedure import Options, identify_driver
+
+    exps = {}
+    for d in args.exp_dirs:
+        exp = io.load_experiment(d)
+        _check_identifiable(exp, d)
+        exps[Path(d).resolve().name] = (d, exp)
+    if len(exps) != len(args.exp_dirs):
+        raise io.InputError(f"{args.exp_dirs[0]}: experiment folders need distinct names")
+    start = TABLE5 if args.start is None else io.load_params(args.start)
+    options = Options(population=args.population, generations=args.generations,
+                      max_iter=args.max_iter, refine_only=args.refine_only)
+    out = Path(args.out)
+    for driver, (d, exp) in exps.items():
+        ddir = out / driver
+        ckpt = ddir / "checkpoint"
+        if ckpt.exists() and not args.resume:
+            raise io.InputError(f"{ckpt}: an earlier run's checkpoint is there; pass "
+                                "--resume to continue it or remove the folder")
+        t0 = time.perf_counter()
+        models = _noise_models(exp, d, args.bj, ddir)
+        result, preds = identify_driver(
+            exp, models, start, key=jax.random.PRNGKey(args.seed), options=options,
+            checkpoint_dir=ckpt,
+            log=lambda msg, t0=t0, driver=driver: _log(
+                f"[{driver} {time.perf_counter() - t0:6.0f} s] {msg}"))
+        result["vaf"] = _vaf_table(exp, preds["single"], preds["separate"], models)
+        result["separate"] = {n: {"params": r["params"], **r["record"]}
+                              for n, r in result["separate"].items()}
+        files = {"params.json": io.json_text(result["params"]),
+                 "results.json": io.json_text(result)}
+        io.write_files(ddir, files)
+        if len(exps) == 1:
+            io.write_files(out, {"params.json": files["params.json"]})
+        _log(f"wrote {ddir} ({time.perf_counter() - t0:.0f} s)")
+        for name, e in result["vaf"].items():
+            cells = "  ".join(f"{k} {e[k].get('vaf_id', float('nan')):6.2f}/"
+                              f"{e[k].get('vaf_val', float('nan')):6.2f}"
+                              for k in ("box_jenkins", "separate", "single") if k in e)
+            print(f"{driver} {name:>4}  VAF id/val %  {cells}")
+
+
 def cmd_demo(args) -> None:
     """The built-in study on synthetic data: generate the 14 trials with Table 5, predict
     them with the same parameters, and fit the Box-Jenkins bound of each."""
@@ -200,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = add("generate", help="write a synthetic experiment directory")
     g.add_argument("out_dir", type=Path, help="experiment directory to write")
     g.add_argument("--params", type=Path, help="parameter file (default: Table 5)")
+    g.add_argument("--driver", type=_driver,
+                   help=f"synthetic driver 1..{len(SYNTHETIC_DRIVERS)} instead of --params "
+                        "(1 is Table 5)")
     g.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
     g.add_argument("--seed", type=int, default=0, help="seed of the forcing and the noise")
     g.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
@@ -220,6 +351,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("exp_dir", type=Path, help="experiment directory")
     b.add_argument("--out", type=Path, required=True, help="output directory")
     b.set_defaults(func=cmd_bj)
+
+    i = add("identify", help="identify each driver's parameters (paper §4.2, Table 3)")
+    i.add_argument("exp_dirs", type=Path, nargs="+", metavar="EXP_DIR",
+                   help="experiment directories, one per driver (with measured delta)")
+    i.add_argument("--out", type=Path, required=True, help="output directory")
+    i.add_argument("--seed", type=int, default=0, help="seed of the evolution strategy")
+    i.add_argument("--population", type=_at_least(4), default=16, help="CMA-ES population per step")
+    i.add_argument("--generations", type=_at_least(1), default=40, help="CMA-ES generations per step")
+    i.add_argument("--max-iter", type=_at_least(1), default=30,
+                   help="Levenberg-Marquardt iterations per step at most")
+    i.add_argument("--bj", type=Path, help="a 'jaxdriver bj' output to reuse (default: fit)")
+    i.add_argument("--start", type=Path,
+                   help="parameter file to start from (default: Table 5)")
+    i.add_argument("--refine-only", action="store_true",
+                   help="skip the evolution strategy: refine the start by gradients alone")
+    i.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from OUT's checkpoints")
+    i.set_defaults(func=cmd_identify)
 
     d = add("demo", help="run the built-in study on synthetic data")
     d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"),

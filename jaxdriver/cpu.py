@@ -9,6 +9,7 @@ from pathlib import Path
 
 import jax
 
+
 def usable_cpus() -> int:
     """CPUs this process may use: its affinity mask, capped by a cgroup CPU quota
     (containers), at least 1."""

@@ -256,3 +256,20 @@ class Experiment:
                                   pick(t.f_v_dot), pick(t.delta))
                   for name, t in self.trials.items()}
         return Experiment(self.Ts * m, trials)
+
+
+# Five synthetic drivers around Table 5, for tests, benchmarks and the demo. As the
+# paper found between its five drivers (§5.3, Fig. 8), they differ mostly in the cost
+# weighting q_delta and the process noise W; the sensory and neuromuscular parameters
+# move a little. Driver 1 is Table 5 itself.
+SYNTHETIC_DRIVERS: tuple[dict, ...] = (
+    TABLE5,
+    {**TABLE5, "q_delta": {"fast": 0.25, "slow": 0.15}, "W": 0.22, "V_a": 0.40,
+     "tau_vi": 0.15},
+    {**TABLE5, "q_delta": {"fast": 0.07, "slow": 0.05}, "W": 0.45, "w_nm": 11.0,
+     "z_nm": 0.50},
+    {**TABLE5, "q_delta": {"fast": 0.18, "slow": 0.11}, "W": 0.28, "V_w": 0.040,
+     "tau_ve": 0.21},
+    {**TABLE5, "q_delta": {"fast": 0.10, "slow": 0.065}, "W": 0.38, "V_p": 1.3,
+     "T_p": 0.75, "T_t": {"fast": 0.0, "slow": -0.45}},
+)
