@@ -60,6 +60,7 @@ from jaxdriver.simulate import (
 __all__ = [
     "FAST",
     "LEAN",
+    "PAPER_STEPS",
     "PARAM_NAMES",
     "PER_VEHICLE",
     "SEARCH_BOUNDS",
@@ -73,7 +74,6 @@ __all__ = [
     "InputError",
     "Objective",
     "Options",
-    "PAPER_STEPS",
     "SearchSpace",
     "Step",
     "Strategy",

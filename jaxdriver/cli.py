@@ -213,10 +213,12 @@ def _check_identifiable(exp: Experiment, path) -> None:
     for name, trial in exp.trials.items():
         if trial.delta is None or not np.any(trial.delta):
             raise io.InputError(f"{path}: trial {name} has no measured 'delta' column")
-    for step in PAPER_STEPS:
-        if not set(step.trials) & set(exp.trials):
-            raise io.InputError(f"{path}: identification step {step.name} needs one of the "
-                                f"trials {', '.join(step.trials)}; the experiment has none")
+    # A step without any of its trials is skipped (a lab may run some conditions only),
+    # but the procedure needs some trial to fit.
+    known = {n for step in PAPER_STEPS for n in step.trials}
+    if not known & set(exp.trials):
+        raise io.InputError(f"{path}: the identification steps fit trials A1..A14; the "
+                            f"experiment has none of them")
     if exp.Ts * exp.trials[next(iter(exp.trials))].n_samples < ID_WINDOW[1] - 1e-9:
         raise io.InputError(f"{path}: trials must cover the identification window "
                             f"{ID_WINDOW[0]:g}-{ID_WINDOW[1]:g} s")

@@ -74,17 +74,29 @@ class Objective(eqx.Module):
     length-``N`` impulse response at a transform length ``>= 2N - 1``, so that the
     product is a linear convolution from zero state); ``weighted[name]``, the weighting
     applied to the measured steering ``delta_exp``; ``windows[name]``, the samples
-    ``[start, stop)`` the cost covers. Built by ``make_objective``.
+    ``[start, stop)`` the cost covers; ``weights[name]``, the trial's share of the
+    cost (data, not structure: ``for_trials`` moves the cost onto some trials without
+    a new compile). Built by ``make_objective``.
     """
 
     prepared: PreparedExperiment
     spectra: dict
     weighted: dict
+    weights: dict
     windows: dict = eqx.field(static=True)
 
     @property
     def names(self) -> tuple[str, ...]:
         return self.prepared.names
+
+    def for_trials(self, names) -> Objective:
+        """The same objective averaged over ``names`` only (the others weigh 0)."""
+        names = set(names)
+        unknown = names - set(self.names)
+        if unknown or not names:
+            raise ValueError(f"for_trials: not trials of the objective: {sorted(unknown)}")
+        w = {n: jnp.asarray(float(n in names) / len(names)) for n in self.names}
+        return dataclasses.replace(self, weights=w)
 
     def _filter(self, name, x):
         """The weighting applied along axis 0 of ``x`` (``(N,)`` or ``(N, p)``)."""
@@ -112,20 +124,26 @@ class Objective(eqx.Module):
             out[name] = self._filter(name, jacobians[name])[start:stop]
         return out
 
+    def _ok(self, preds):
+        """Every trial that counts has a prediction."""
+        return jnp.all(jnp.stack([preds[n].ok | (self.weights[n] == 0) for n in self.names]))
+
     def reference_cost(self):
         """The cost of predicting no steering (``delta_sim = 0``), the scale of a
         failed member's cost."""
-        return jnp.mean(jnp.stack([jnp.mean(self.weighted[n][slice(*self.windows[n])] ** 2)
-                                   for n in self.names]))
+        return sum(self.weights[n] * jnp.mean(self.weighted[n][slice(*self.windows[n])] ** 2)
+                   for n in self.names)
 
     def cost(self, params: dict[str, DriverParams]):
-        """``mean over trials of mean(eps^2)`` over their windows, and ``ok``: every
-        trial's prediction exists. A failed member costs ``FAILED_COST_FACTOR`` times
-        ``reference_cost()`` (finite, never NaN)."""
+        """``sum over trials of weight * mean(eps^2)`` over their windows (by default
+        the mean over trials), and ``ok``: every trial that counts has a prediction.
+        A failed member costs ``FAILED_COST_FACTOR`` times ``reference_cost()`` (finite,
+        never NaN)."""
         preds = predict_experiment(params, self.prepared)
         eps = self.errors({k: p.delta for k, p in preds.items()})
-        c = jnp.mean(jnp.stack([jnp.mean(e**2) for e in eps.values()]))
-        ok = jnp.all(jnp.stack([p.ok for p in preds.values()])) & jnp.isfinite(c)
+        c = sum(self.weights[n] * jnp.mean(jnp.where(self.weights[n] > 0, eps[n], 0.0) ** 2)
+                for n in self.names)
+        ok = self._ok(preds) & jnp.isfinite(c)
         return jnp.where(ok, c, FAILED_COST_FACTOR * self.reference_cost()), ok
 
 
@@ -162,7 +180,8 @@ def make_objective(experiment: Experiment, noise_models: dict, *, window=ID_WIND
         spectra[name] = jnp.fft.rfft(jnp.asarray(h), L)
         weighted[name] = jnp.asarray(scipy.signal.fftconvolve(trial.delta, h)[:n])
         windows[name] = (int(idx[0]), int(idx[-1]) + 1)
-    return Objective(prepared, spectra, weighted, windows)
+    weights = {n: jnp.asarray(1.0 / len(prepared.names)) for n in prepared.names}
+    return Objective(prepared, spectra, weighted, weights, windows)
 
 
 # ---------------------------------------------------------------------------
@@ -225,37 +244,50 @@ class SearchSpace:
     def _log(self):
         return np.array([n in LOG_SCALE for n, _ in self.columns])
 
-    def values(self, u):
-        """Parameter values ``x`` of search coordinates ``u`` (``(..., p)``)."""
+    def _ratio(self):
         lo, hi = np.array(self.bounds).T
-        log = self._log()
-        lin = lo + (hi - lo) * u
-        geo = lo * jnp.exp(u * np.log(np.where(log, hi / lo, 2.0)))
-        return jnp.where(log, geo, lin)
+        return lo, hi, np.log(np.where(self._log(), hi / lo, 2.0))
+
+    def values(self, u) -> np.ndarray:
+        """Parameter values ``x`` of search coordinates ``u`` (``(..., p)``)."""
+        lo, hi, ratio = self._ratio()
+        u = np.asarray(u, float)
+        return np.where(self._log(), lo * np.exp(u * ratio), lo + (hi - lo) * u)
 
     def coordinates(self, x) -> np.ndarray:
-        """Inverse of ``values`` (numpy, on the host)."""
-        lo, hi = np.array(self.bounds).T
+        """Inverse of ``values``."""
+        lo, hi, ratio = self._ratio()
         x = np.asarray(x, float)
-        log = self._log()
         with np.errstate(divide="ignore", invalid="ignore"):
-            geo = np.log(x / lo) / np.log(np.where(log, hi / lo, 2.0))
-        return np.where(log, geo, (x - lo) / (hi - lo))
+            geo = np.log(x / lo) / ratio
+        return np.where(self._log(), geo, (x - lo) / (hi - lo))
 
-    def scale(self, u):
-        """``dx/du`` at ``u`` (``(p,)``), for the chain rule and the standard errors."""
-        lo, hi = np.array(self.bounds).T
-        log = self._log()
-        return jnp.where(log, self.values(u) * np.log(np.where(log, hi / lo, 2.0)), hi - lo)
+    def scale(self, u) -> np.ndarray:
+        """``dx/du`` at ``u`` (``(..., p)``), for the chain rule and the standard errors."""
+        lo, hi, ratio = self._ratio()
+        return np.where(self._log(), self.values(u) * ratio, hi - lo)
 
-    def params(self, u, base: dict[str, DriverParams]) -> dict[str, DriverParams]:
-        """``base`` (vehicle -> parameters) with the free values set from ``u`` (``(p,)``)."""
-        x = self.values(u)
+    def params(self, U, base: dict[str, DriverParams]) -> dict[str, DriverParams]:
+        """``base`` (vehicle -> parameters) with the free values set from ``U``: one
+        member for ``U`` shaped ``(p,)``, a population (every field ``(P,)``) for
+        ``(P, p)``."""
+        X = self.values(U)
+        lead = X.shape[:-1]
         out = {}
         for v, p in base.items():
-            changes = {n: x[j] for j, (n, veh) in enumerate(self.columns) if veh in (None, v)}
-            out[v] = p._replace(**changes)
+            fields = {n: np.broadcast_to(np.asarray(getattr(p, n), float), lead)
+                      for n in PARAM_NAMES}
+            for j, (n, veh) in enumerate(self.columns):
+                if veh in (None, v):
+                    fields[n] = X[..., j]
+            out[v] = DriverParams(**{n: jnp.asarray(fields[n]) for n in PARAM_NAMES})
         return out
+
+    def jacobian_columns(self, vehicles) -> np.ndarray:
+        """Indices of this space's columns among ``parameter_columns(vehicles)``, the
+        columns of ``population_residuals``'s Jacobian."""
+        every = parameter_columns(vehicles)
+        return np.array([every.index(c) for c in self.columns])
 
     def read(self, params: dict[str, DriverParams]) -> np.ndarray:
         """The free values ``x`` held in ``params`` (the first vehicle's, for a shared
@@ -275,41 +307,42 @@ class SearchSpace:
 # Population cost and Jacobian: one call each evaluates members on every device.
 
 
-@functools.partial(jax.jit, static_argnames=("space",))
-def population_cost(U, base, objective: Objective, *, space: SearchSpace):
-    """Cost and ``ok`` of each row of ``U`` (``(P, p)`` search coordinates): ``(P,)``
-    each. Members are spread over the devices (``simulate.map_population``)."""
-    return map_population(lambda u, b, o: o.cost(space.params(u, b)), U, base, objective)
+@jax.jit
+def population_cost(params: dict[str, DriverParams], objective: Objective):
+    """Cost and ``ok`` of each member of ``params`` (every field with a leading
+    population axis ``(P,)``): ``(P,)`` each. Members are spread over the devices
+    (``simulate.map_population``); one compiled program serves every free set and
+    every choice of trial weights."""
+    return map_population(lambda q, o: o.cost(q), params, objective)
 
 
-@functools.partial(jax.jit, static_argnames=("space",))
-def population_residuals(U, base, objective: Objective, *, space: SearchSpace):
-    """Residuals and their Jacobians for each row of ``U`` (``(P, p)``).
+@jax.jit
+def population_residuals(params: dict[str, DriverParams], objective: Objective):
+    """Residuals and their Jacobians for each member of ``params`` (leading axis
+    ``(P,)``).
 
     The residual vector ``r`` (``(P, m)``) stacks each trial's
-    ``eps / sqrt(n_window n_trials)``, so that ``r' r`` is the cost;
-    ``J = dr/du`` (``(P, m, p)``) by forward mode: ``prediction_jacobian`` over every
-    parameter (so steps with different free sets share one compiled program), its
-    columns picked and times ``dx/du``. ``ok`` (``(P,)``): every prediction exists
-    (else ``r`` and ``J`` are zeros). ``deltas[name]`` (``(P, N)``): the predictions.
+    ``sqrt(weight / n_window) eps``, so that ``r' r`` is the cost; ``J = dr/dtheta``
+    (``(P, m, c)``) over every column of ``parameter_columns(params)`` by forward mode
+    (``prediction_jacobian``), so that steps with different free sets share one
+    compiled program. ``ok`` (``(P,)``): every trial that counts has a prediction (else
+    ``r`` and ``J`` are zeros). ``deltas[name]`` (``(P, N)``): the predictions.
     """
-    params = jax.vmap(space.params, in_axes=(0, None))(U, base)
     preds, jacs = jacobian_population(params, objective.prepared)
-    every = parameter_columns(base)
-    pick = np.array([every.index(c) for c in space.columns])
-    n_trials = len(objective.names)
 
-    def member(u, pred, jac):
+    def member(pred, jac):
         eps = objective.errors({k: p.delta for k, p in pred.items()})
-        Jeps = objective.error_jacobians({k: v[:, pick] for k, v in jac.items()})
-        w = {k: 1.0 / math.sqrt(eps[k].shape[0] * n_trials) for k in objective.names}
-        r = jnp.concatenate([eps[k] * w[k] for k in objective.names])
-        J = jnp.concatenate([Jeps[k] * w[k] for k in objective.names]) * space.scale(u)
-        ok = jnp.all(jnp.stack([p.ok for p in pred.values()])) & jnp.all(jnp.isfinite(r))
-        ok = ok & jnp.all(jnp.isfinite(J))
+        Jeps = objective.error_jacobians(jac)
+        w = {k: jnp.sqrt(objective.weights[k] / eps[k].shape[0]) for k in objective.names}
+        # A trial that does not count adds zero rows, whatever its prediction.
+        counts = {k: objective.weights[k] > 0 for k in objective.names}
+        r = jnp.concatenate([jnp.where(counts[k], eps[k], 0.0) * w[k] for k in objective.names])
+        J = jnp.concatenate([jnp.where(counts[k], Jeps[k], 0.0) * w[k]
+                             for k in objective.names])
+        ok = objective._ok(pred) & jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(J))
         return jnp.where(ok, r, 0.0), jnp.where(ok, J, 0.0), ok
 
-    r, J, ok = jax.vmap(member)(U, preds, jacs)
+    r, J, ok = jax.vmap(member)(preds, jacs)
     return r, J, ok, {k: p.delta for k, p in preds.items()}
 
 
@@ -458,7 +491,7 @@ def covariance(J: np.ndarray, r: np.ndarray, *, max_lag: int = 200) -> np.ndarra
 
 
 def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_iter: int = 50,
-           ftol: float = 1e-10, xtol: float = 1e-8, gtol: float = 1e-10,
+           ftol: float = 1e-10, xtol: float = 1e-8, gtol: float = 1e-8,
            damping: float = 1e-3, progress: Callable | None = None):
     """Bounded Levenberg-Marquardt from ``u0`` (``(p,)``) in the box
     ``[lower, upper]``.
@@ -469,8 +502,9 @@ def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_it
     device when there are two) and keeps the better one that lowers ``r' r``. The
     step solves ``(J'J + lam diag(J'J)) du = -J'r`` on the variables not held at a
     bound by their gradient, and is clipped to the box. Stops when the cost falls by
-    less than ``ftol`` relatively, the step is shorter than ``xtol``, the projected
-    gradient is below ``gtol``, or after ``max_iter`` iterations.
+    less than ``ftol`` relatively, the step is shorter than ``xtol``, the largest
+    projected gradient component ``|J'r|`` is below ``gtol`` times the cost ``r'r``,
+    or after ``max_iter`` iterations.
 
     Returns ``(u, r, J, cost, iterations, evaluations, reason)``.
     """
@@ -488,7 +522,7 @@ def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_it
         H = J.T @ J
         held = ((u <= lower) & (g > 0)) | ((u >= upper) & (g < 0))
         free = ~held
-        if np.max(np.abs(g[free]), initial=0.0) < gtol:
+        if np.max(np.abs(g[free]), initial=0.0) <= gtol * cost:
             reason = "gtol"
             break
         while True:
@@ -583,7 +617,7 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
     while int(state.generation) < generations:
         g = int(state.generation)
         U = host(cma_ask(state, jax.random.fold_in(key, g), population=population))
-        costs = host(population_cost(U, base, objective, space=space)[0])
+        costs = host(population_cost(space.params(U, base), objective)[0])
         state = host(cma_tell(state, U, costs))
         history.append(float(state.best_cost))
         if path is not None:
@@ -591,7 +625,7 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
         if progress is not None:
             progress(g + 1, history[-1])
     u = np.asarray(state.best_u)
-    return SearchResult(u, np.asarray(space.values(u)), float(state.best_cost),
+    return SearchResult(u, space.values(u), float(state.best_cost),
                         tuple(history), state)
 
 
@@ -608,15 +642,17 @@ def refine(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
 
     seen = {}  # predictions by candidate, to return the final one's
 
+    pick = space.jacobian_columns(base)
+
     def residuals(U):
-        r, J, ok, deltas = population_residuals(U, base, objective, space=space)
+        r, J, ok, deltas = population_residuals(space.params(U, base), objective)
         for k, u in enumerate(U):
             seen[u.tobytes()] = {n: np.asarray(d[k]) for n, d in deltas.items()}
-        return np.asarray(r), np.asarray(J), np.asarray(ok)
+        return np.asarray(r), np.asarray(J)[:, :, pick] * space.scale(U)[:, None, :], \
+            np.asarray(ok)
 
     u, r, J, cost, its, evals, reason = levenberg_marquardt(
         residuals, space.coordinates(x0), max_iter=max_iter, ftol=ftol, progress=progress)
-    scale = np.asarray(space.scale(u))
-    Jx = J / np.where(scale == 0, 1.0, scale)
-    return Refinement(u, np.asarray(space.values(u)), cost, its, evals, reason, J,
+    Jx = J / space.scale(u)
+    return Refinement(u, space.values(u), cost, its, evals, reason, J,
                       covariance(Jx, r), seen[u.tobytes()])

@@ -23,7 +23,6 @@ import time
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxdriver import identify
@@ -114,31 +113,31 @@ def _subset(experiment: Experiment, names) -> Experiment:
     return Experiment(experiment.Ts, {n: experiment.trials[n] for n in names})
 
 
-def run_step(experiment: Experiment, noise_models: dict, params, step: Step, *, key,
-             options: Options, identified=(), fixed_per_vehicle=None, checkpoint=None,
+def run_step(objective: identify.Objective, params, step: Step, *, key, options: Options,
+             identified=(), fixed_per_vehicle=None, checkpoint=None,
              log: Callable = lambda msg: None):
     """One step: search (unless ``options.refine_only``) and refine the free
-    parameters of ``step`` on its trials, starting from ``params``.
+    parameters of ``step``, starting from ``params``, on ``objective`` weighted onto
+    the step's trials (``Objective.for_trials``: one compiled program for every step).
 
-    The search's mean starts at the box's centre for a parameter not in
-    ``identified`` and at its value in ``params`` otherwise, with step size
-    ``options.sigma`` if any free parameter is new and ``options.later_sigma`` if
-    none is. Returns ``(record, params, objective, refinement)``: a JSON-able record
-    (values, standard errors, correlation, cost, evaluations, seconds) and ``params``
-    with the step's values."""
+    Per-vehicle parameters are free for the vehicles of the step's trials. The
+    search's mean starts at the box's centre for a parameter not in ``identified``
+    and at its value in ``params`` otherwise, with step size ``options.sigma`` if any
+    free parameter is new and ``options.later_sigma`` if none is. Returns ``(record,
+    params, refinement)``: a JSON-able record (values, standard errors, correlation,
+    cost, evaluations, seconds) and ``params`` with the step's values."""
     t0 = time.perf_counter()
-    exp = _subset(experiment, [n for n in step.trials if n in experiment.trials])
-    objective = identify.make_objective(exp, noise_models, window=options.window)
-    space = identify.SearchSpace.of(step.free, objective.prepared.vehicles,
+    objective = objective.for_trials(step.trials)
+    vehicle = {n: v for g in objective.prepared.groups for n, v in zip(g.names, g.vehicles)}
+    space = identify.SearchSpace.of(step.free, {vehicle[n] for n in step.trials},
                                     fixed_per_vehicle=fixed_per_vehicle)
-    base = {v: params[v] for v in objective.prepared.vehicles}
-    start = np.clip(space.read(base), *np.array(space.bounds).T)
-    record = {"trials": list(exp.trials), "free": list(space.labels)}
+    start = np.clip(space.read(params), *np.array(space.bounds).T)
+    record = {"trials": list(step.trials), "free": list(space.labels)}
     if not options.refine_only:
         known = np.array([n in identified for n, _ in space.columns])
         centre = space.values(np.full(space.size, 0.5))
         found = identify.search(
-            objective, space, base, key=key, population=options.population,
+            objective, space, params, key=key, population=options.population,
             generations=options.generations, mean=np.where(known, start, centre),
             sigma=options.later_sigma if known.all() else options.sigma,
             checkpoint=checkpoint,
@@ -148,7 +147,7 @@ def run_step(experiment: Experiment, noise_models: dict, params, step: Step, *, 
         record["search"] = {"cost": found.cost, "evaluations":
                             options.population * options.generations}
         start = found.x
-    res = identify.refine(objective, space, base, start, max_iter=options.max_iter,
+    res = identify.refine(objective, space, params, start, max_iter=options.max_iter,
                           progress=lambda i, c: log(f"step {step.name}: refinement "
                                                     f"iteration {i}, cost {c:.4g}, "
                                                     f"{time.perf_counter() - t0:.0f} s"))
@@ -159,8 +158,7 @@ def run_step(experiment: Experiment, noise_models: dict, params, step: Step, *, 
         refinement={"iterations": res.iterations, "evaluations": res.evaluations,
                     "stopped": res.reason},
         seconds=time.perf_counter() - t0)
-    fitted = space.params(jnp.asarray(res.u), base)
-    return record, {**params, **fitted}, objective, res
+    return record, space.params(res.u, params), res
 
 
 def _save(path: pathlib.Path, obj, deltas: dict) -> None:
@@ -206,6 +204,7 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
     separate set (``"separate"``).
     """
     t0 = time.perf_counter()
+    objective = identify.make_objective(experiment, noise_models, window=options.window)
     ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir)
     if ckpt is not None:
         ckpt.mkdir(parents=True, exist_ok=True)
@@ -229,8 +228,8 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
             log(f"step {step.name}: finished before, reused")
             record, params = saved["record"], _params(saved["params"], vehicles)
         else:
-            record, params, _, res = run_step(
-                experiment, noise_models, params, Step(step.name, tuple(trials), free),
+            record, params, res = run_step(
+                objective, params, Step(step.name, tuple(trials), free),
                 key=jax.random.fold_in(key, i), options=options, identified=identified,
                 fixed_per_vehicle={"T_t": ("fast",)},
                 checkpoint=None if ckpt is None else ckpt / f"step{step.name}_search.npz",
@@ -262,8 +261,8 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
             if saved is None:
                 free = tuple(n for n in PARAM_NAMES if n not in SEPARATE_HELD)
                 v = trial.spec.vehicle_name
-                record, fitted, _, res = run_step(
-                    experiment, noise_models, {v: params[v]}, Step(name, (name,), free),
+                record, fitted, res = run_step(
+                    objective, params, Step(name, (name,), free),
                     key=key, options=sep_options, identified=PARAM_NAMES, log=log)
                 saved, deltas = {"record": record, "params": _table({v: fitted[v]})}, res.deltas
                 if path is not None:

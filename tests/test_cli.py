@@ -13,6 +13,7 @@ import pytest
 
 from jaxdriver.cli import compilation_cache_dir, main
 from jaxdriver.experiment import TABLE5
+from jaxdriver.io import load_params
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 
@@ -234,3 +235,65 @@ def test_command_keeps_compiled_programs_on_disk(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "Error" not in run.stderr, run.stderr  # JAX only warns when the cache fails
     assert any(f.name.startswith("jit_") for f in cache.iterdir())
+
+
+@pytest.fixture(scope="module")
+def driver_experiment(tmp_path_factory):
+    """Synthetic driver 2 on the two f_v-only trials (one trial kind, one compiled
+    program for every step), 92 s at Ts = 0.05 s: the identification window fits."""
+    out = tmp_path_factory.mktemp("id") / "driver2"
+    assert main(["generate", str(out), "--driver", "2", "--trials", "A3,A10", "--duration",
+                 "92", "--Ts", "0.05", "--seed", "4"]) == 0
+    return out
+
+
+def test_identify_writes_parameters_results_and_resumes(driver_experiment, tmp_path, capsys):
+    out = tmp_path / "id"
+    cmd = ["identify", str(driver_experiment), "--out", str(out), "--refine-only",
+           "--max-iter", "3"]
+    assert main(cmd) == 0
+    printed = capsys.readouterr()
+    assert "driver2   A3  VAF" in printed.out and "step 1: refinement iteration" in printed.err
+    table = load_params(out / "params.json")
+    assert (out / "driver2" / "params.json").read_text() == (out / "params.json").read_text()
+    results = json.loads((out / "driver2" / "results.json").read_text())
+    assert set(results["steps"]) == {"1", "2", "4"}  # step 3 needs a preview trial
+    assert results["noise_ratio"] > 0 and results["steps"]["1"]["W_before"] > 0
+    assert set(results["separate"]) == {"A3", "A10"}
+    for name in ("A3", "A10"):
+        row = results["vaf"][name]
+        assert set(row) == {"box_jenkins", "separate", "single"}
+        # Noisy data at a coarse Ts: the linear bound itself explains little; the
+        # single set comes within a few points of it.
+        assert row["single"]["vaf_id"] > row["box_jenkins"]["vaf_id"] - 5
+    # The parameter file reproduces the single set's fit.
+    assert main(["simulate", str(driver_experiment), "--params", str(out / "params.json"),
+                 "--out", str(tmp_path / "sim")]) == 0
+    sim = json.loads((tmp_path / "sim" / "summary.json").read_text())["trials"]
+    for name in ("A3", "A10"):
+        assert abs(sim[name]["vaf_id"] - results["vaf"][name]["single"]["vaf_id"]) < 1e-6
+    assert table["q_delta"]["fast"] != 0.13  # moved from the start (Table 5)
+    capsys.readouterr()
+    # A second run refuses to overwrite the checkpoints; --resume reuses every stage.
+    assert main(cmd) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pass --resume" in err[0], err
+    before = (out / "params.json").read_text()
+    assert main(cmd + ["--resume"]) == 0
+    assert "finished before, reused" in capsys.readouterr().err
+    assert (out / "params.json").read_text() == before
+
+
+def test_identify_bad_input_writes_nothing(driver_experiment, tmp_path, capsys):
+    exp = copy_experiment(driver_experiment, tmp_path / "exp")
+    edit_csv(exp / "A3.csv", lambda ls: [",".join(x.split(",")[:5]) for x in ls])
+    out = tmp_path / "id"
+    assert main(["identify", str(exp), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trial A3 has no measured 'delta' column" in err[0], err
+    assert not out.exists()
+    short = tmp_path / "short"
+    assert main(["generate", str(short), "--trials", "A3", "--duration", "3", "--no-noise"]) == 0
+    assert main(["identify", str(short), "--out", str(out)]) == 2
+    assert "must cover the identification window" in capsys.readouterr().err
+    assert not out.exists()

@@ -66,32 +66,57 @@ def test_cost_residuals_and_jacobian(setup):
     u = np.clip(u_true + np.array([0.05, -0.04, 0.03, -0.02]), 0, 1)
     h = 1e-5
     U = np.concatenate([[u_true, u], u + h * np.eye(4), u - h * np.eye(4)])
-    costs, ok = identify.population_cost(jnp.asarray(U), base, obj, space=space)
+    costs, ok = identify.population_cost(space.params(U, base), obj)
     assert np.all(ok)
-    r, J, ok_r, _ = identify.population_residuals(jnp.asarray(U[:2]), base, obj, space=space)
+    r, J, ok_r, _ = identify.population_residuals(space.params(U[:2], base), obj)
     assert np.all(ok_r)
     np.testing.assert_allclose(costs[:2], jnp.sum(r**2, axis=1), rtol=1e-12)
     assert costs[0] < 1e-20 * costs[1]
     fd = (costs[2:6] - costs[6:10]) / (2 * h)
-    np.testing.assert_allclose(2 * J[1].T @ r[1], fd, rtol=1e-6)
+    J_u = np.asarray(J[1])[:, space.jacobian_columns(base)] * space.scale(u)
+    np.testing.assert_allclose(2 * J_u.T @ r[1], fd, rtol=1e-6)
+
+
+def test_trial_weights(setup):
+    """``for_trials`` moves the whole cost onto some trials: the cost of A3 alone is
+    its mean(eps^2), and the residuals of the other trial are zero rows."""
+    exp, models, obj, base, space = setup
+    u = np.clip(space.coordinates(space.read(base)) + 0.05, 0, 1)
+    params = space.params(np.stack([u, u]), base)
+    one = obj.for_trials(["A3"])
+    cost, _ = identify.population_cost(params, one)
+    r, _, _, deltas = identify.population_residuals(params, one)
+    ref = np.mean(_eq13(exp, models, "A3", np.asarray(deltas["A3"][0])) ** 2)
+    np.testing.assert_allclose(cost[0], ref, rtol=1e-10)
+    n3 = obj.windows["A3"][1] - obj.windows["A3"][0]
+    assert np.all(r[0, n3:] == 0) and np.all(r[0, :n3] != 0)
+    with pytest.raises(ValueError, match="not trials of the objective"):
+        obj.for_trials(["A7"])
+
+
+# Every parameter that acts on these trials (T_t and T_p act with preview only), but W:
+# scaling all four noise amplitudes together leaves the Kalman gain and so delta_sim
+# unchanged, which is why the procedure sets W from the noise ratio (§4.2).
+ACTING = ("q_delta", "V_a", "V_w", "V_p", "tau_vi", "tau_ve", "w_nm", "z_nm")
 
 
 def test_refinement_recovers_the_parameters(setup):
-    """From a start 20 % off, refinement recovers every free parameter to 1e-3
-    relative (delays to 1e-3 s), lowers the cost, and leaves the others exact."""
-    _, _, obj, base, space = setup
+    """From a start 20 % off in every acting parameter, refinement recovers each to
+    1e-3 relative (delays to 1e-3 s), lowers the cost, and leaves the others exact."""
+    _, _, obj, base, _ = setup
+    space = identify.SearchSpace.of(ACTING, obj.prepared.vehicles)
     x_true = space.read(base)
-    start = x_true * np.array([1.2, 0.8, 1.2, 1.2])
-    c0 = float(identify.population_cost(jnp.asarray([space.coordinates(start)] * 2), base,
-                                        obj, space=space)[0][0])
+    start = x_true * (1 + 0.2 * np.resize([1, -1], space.size))
+    c0 = float(identify.population_cost(space.params(np.stack([space.coordinates(start)] * 2),
+                                                     base), obj)[0][0])
     res = identify.refine(obj, space, base, start)
-    assert res.cost < c0
+    assert res.cost < 1e-12 * c0
     for (name, _), x, xt in zip(space.columns, res.x, x_true):
-        tol = 1e-3 if name == "tau_vi" else 1e-3 * xt
+        tol = 1e-3 if name.startswith("tau") else 1e-3 * xt
         assert abs(x - xt) < tol, (name, x, xt)
-    fitted = space.params(jnp.asarray(res.u), base)
+    fitted = space.params(res.u, base)
     for v in base:
-        for name in ("V_a", "V_w", "V_p", "W", "tau_ve", "T_t", "T_p", "z_nm"):
+        for name in ("W", "T_t", "T_p"):
             assert float(getattr(fitted[v], name)) == float(getattr(base[v], name))
     assert np.all(np.isfinite(res.standard_errors))
     np.testing.assert_allclose(np.diag(res.correlation), 1.0, rtol=1e-12)
@@ -122,11 +147,11 @@ def test_search_reaches_the_basin_and_resumes(setup, tmp_path):
 def test_failed_members_cost_finite(setup):
     _, _, obj, base, space = setup
     u = space.coordinates(space.read(base))
-    U = jnp.asarray([u, np.full(4, np.nan)])
-    costs, ok = identify.population_cost(U, base, obj, space=space)
+    params = space.params(np.stack([u, np.full(4, np.nan)]), base)
+    costs, ok = identify.population_cost(params, obj)
     assert bool(ok[0]) and not bool(ok[1])
     assert np.isfinite(costs[1]) and costs[1] > 1e3 * obj.reference_cost()
-    r, J, ok_r, _ = identify.population_residuals(U, base, obj, space=space)
+    r, J, ok_r, _ = identify.population_residuals(params, obj)
     assert not bool(ok_r[1]) and np.all(np.isfinite(r)) and np.all(np.isfinite(J))
 
 
