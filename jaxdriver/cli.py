@@ -242,10 +242,66 @@ def _vaf_table(exp: Experiment, single: dict, separate: dict, bj_models: dict) -
     return out
 
 
-def cmd_identify(args) -> None:
+def _averaged(exps: dict) -> Experiment:
+    """The drivers' measured steering averaged trial by trial, over the trials all
+    experiments share; their forcing must be the same (the paper's drivers drove the
+    same forcing signals)."""
+    from jaxdriver.experiment import TrialData
+
+    (first_dir, first), *others = exps.values()
+    names = [n for n in first.trials if all(n in e.trials for _, e in others)]
+    if not names:
+        raise io.InputError(f"{first_dir}: averaged data: the experiments share no trial")
+    trials = {}
+    for n in names:
+        t0 = first.trials[n]
+        for d, e in others:
+            t = e.trials[n]
+            if (e.Ts != first.Ts or t.n_samples != t0.n_samples
+                    or not all(np.allclose(getattr(t, k), getattr(t0, k), rtol=1e-9, atol=1e-12)
+                               for k in ("f_t", "f_v", "f_w"))):
+                raise io.InputError(f"{d}: averaged data: trial {n} has other forcing, sample "
+                                    f"time or length than in {first_dir}")
+        delta = np.mean([e.trials[n].delta for _, e in exps.values()], axis=0)
+        trials[n] = TrialData(t0.spec, t0.f_t, t0.f_v, t0.f_w, t0.f_v_dot, delta)
+    return Experiment(first.Ts, trials)
+
+
+def _identify_one(driver: str, exp: Experiment, exp_dir, bj_dir, args, start, options, *,
+                  fixed_W=None, single=False) -> dict:
     import jax
 
-    from jaxdriver.procedure import Options, identify_driver
+    from jaxdriver.procedure import identify_driver
+
+    out = Path(args.out)
+    ddir = out / driver
+    t0 = time.perf_counter()
+    models = _noise_models(exp, exp_dir, bj_dir, ddir)
+    result, preds = identify_driver(
+        exp, models, start, key=jax.random.PRNGKey(args.seed), options=options,
+        fixed_W=fixed_W, checkpoint_dir=ddir / "checkpoint",
+        log=lambda msg: _log(f"[{driver} {time.perf_counter() - t0:6.0f} s] {msg}"))
+    result["vaf"] = _vaf_table(exp, preds["single"], preds["separate"], models)
+    result["separate"] = {n: {"params": r["params"], **r["record"]}
+                          for n, r in result["separate"].items()}
+    if fixed_W is not None:
+        result["W_fixed"] = fixed_W
+    files = {"params.json": io.json_text(result["params"]),
+             "results.json": io.json_text(result)}
+    io.write_files(ddir, files)
+    if single:
+        io.write_files(out, {"params.json": files["params.json"]})
+    _log(f"wrote {ddir} ({time.perf_counter() - t0:.0f} s)")
+    for name, e in result["vaf"].items():
+        cells = "  ".join(f"{k} {e[k].get('vaf_id', float('nan')):6.2f}/"
+                          f"{e[k].get('vaf_val', float('nan')):6.2f}"
+                          for k in ("box_jenkins", "separate", "single") if k in e)
+        print(f"{driver} {name:>4}  VAF id/val %  {cells}")
+    return result
+
+
+def cmd_identify(args) -> None:
+    from jaxdriver.procedure import Options
 
     exps = {}
     for d in args.exp_dirs:
@@ -254,37 +310,31 @@ def cmd_identify(args) -> None:
         exps[Path(d).resolve().name] = (d, exp)
     if len(exps) != len(args.exp_dirs):
         raise io.InputError(f"{args.exp_dirs[0]}: experiment folders need distinct names")
+    if "averaged" in exps and len(exps) > 1:
+        raise io.InputError(f"{exps['averaged'][0]}: 'averaged' is the name of the "
+                            "averaged data's results; rename the folder")
+    averaged = _averaged(exps) if len(exps) > 1 else None
     start = TABLE5 if args.start is None else io.load_params(args.start)
     options = Options(population=args.population, generations=args.generations,
                       max_iter=args.max_iter, refine_only=args.refine_only)
     out = Path(args.out)
-    for driver, (d, exp) in exps.items():
-        ddir = out / driver
-        ckpt = ddir / "checkpoint"
+    names = list(exps) + (["averaged"] if averaged is not None else [])
+    for driver in names:
+        ckpt = out / driver / "checkpoint"
         if ckpt.exists() and not args.resume:
             raise io.InputError(f"{ckpt}: an earlier run's checkpoint is there; pass "
                                 "--resume to continue it or remove the folder")
-        t0 = time.perf_counter()
-        models = _noise_models(exp, d, args.bj, ddir)
-        result, preds = identify_driver(
-            exp, models, start, key=jax.random.PRNGKey(args.seed), options=options,
-            checkpoint_dir=ckpt,
-            log=lambda msg, t0=t0, driver=driver: _log(
-                f"[{driver} {time.perf_counter() - t0:6.0f} s] {msg}"))
-        result["vaf"] = _vaf_table(exp, preds["single"], preds["separate"], models)
-        result["separate"] = {n: {"params": r["params"], **r["record"]}
-                              for n, r in result["separate"].items()}
-        files = {"params.json": io.json_text(result["params"]),
-                 "results.json": io.json_text(result)}
-        io.write_files(ddir, files)
-        if len(exps) == 1:
-            io.write_files(out, {"params.json": files["params.json"]})
-        _log(f"wrote {ddir} ({time.perf_counter() - t0:.0f} s)")
-        for name, e in result["vaf"].items():
-            cells = "  ".join(f"{k} {e[k].get('vaf_id', float('nan')):6.2f}/"
-                              f"{e[k].get('vaf_val', float('nan')):6.2f}"
-                              for k in ("box_jenkins", "separate", "single") if k in e)
-            print(f"{driver} {name:>4}  VAF id/val %  {cells}")
+    # With several drivers, --bj DIR holds one 'jaxdriver bj' output per driver.
+    bj = lambda driver: (None if args.bj is None else
+                         args.bj if len(exps) == 1 else Path(args.bj) / driver)
+    results = {}
+    for driver, (d, exp) in exps.items():
+        results[driver] = _identify_one(driver, exp, d, bj(driver), args, start, options,
+                                        single=len(exps) == 1)
+    if averaged is not None:
+        W = float(np.mean([r["params"]["W"] for r in results.values()]))
+        _identify_one("averaged", averaged, args.exp_dirs[0], bj("averaged"), args, start,
+                      options, fixed_W=W)
 
 
 def cmd_demo(args) -> None:
@@ -354,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", type=Path, required=True, help="output directory")
     b.set_defaults(func=cmd_bj)
 
-    i = add("identify", help="identify each driver's parameters (paper §4.2, Table 3)")
+    i = add("identify", help="identify each driver's parameters (paper §4.2, Table 3); "
+                             "with several drivers also their averaged data")
     i.add_argument("exp_dirs", type=Path, nargs="+", metavar="EXP_DIR",
                    help="experiment directories, one per driver (with measured delta)")
     i.add_argument("--out", type=Path, required=True, help="output directory")
@@ -363,7 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--generations", type=_at_least(1), default=40, help="CMA-ES generations per step")
     i.add_argument("--max-iter", type=_at_least(1), default=30,
                    help="Levenberg-Marquardt iterations per step at most")
-    i.add_argument("--bj", type=Path, help="a 'jaxdriver bj' output to reuse (default: fit)")
+    i.add_argument("--bj", type=Path,
+                   help="a 'jaxdriver bj' output to reuse (several experiments: one per "
+                        "experiment folder name, and 'averaged', inside it; default: fit)")
     i.add_argument("--start", type=Path,
                    help="parameter file to start from (default: Table 5)")
     i.add_argument("--refine-only", action="store_true",

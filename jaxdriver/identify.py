@@ -444,13 +444,14 @@ def cma_tell(state: CMAState, U, costs) -> CMAState:
 @dataclasses.dataclass(frozen=True)
 class Refinement:
     """Result of ``refine``: coordinates ``u`` and values ``x`` of the free parameters,
-    the cost ``r' r``, iterations and evaluations made, why it stopped, the residuals'
+    the cost ``r' r`` there and at the start, iterations and evaluations made, why it stopped, the residuals'
     Jacobian at ``u`` (``(m, p)``), the approximate covariance of ``x`` and the
     predictions ``delta_sim`` there (by trial)."""
 
     u: np.ndarray
     x: np.ndarray
     cost: float
+    start_cost: float
     iterations: int
     evaluations: int
     reason: str
@@ -506,14 +507,14 @@ def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_it
     projected gradient component ``|J'r|`` is below ``gtol`` times the cost ``r'r``,
     or after ``max_iter`` iterations.
 
-    Returns ``(u, r, J, cost, iterations, evaluations, reason)``.
+    Returns ``(u, r, J, cost, iterations, evaluations, reason, start_cost)``.
     """
     u = np.clip(np.asarray(u0, float), lower, upper)
     r, J, ok = (np.asarray(a)[0] for a in residuals(np.stack([u, u])))
     evaluations = 1
     if not ok:
         raise ValueError("levenberg_marquardt: the model has no prediction at the start")
-    cost = float(r @ r)
+    cost = start_cost = float(r @ r)
     lam = damping
     reason = "max_iter"
     it = 0
@@ -557,7 +558,7 @@ def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_it
         if step < xtol:
             reason = "xtol"
             break
-    return u, r, J, cost, it, evaluations, reason
+    return u, r, J, cost, it, evaluations, reason, start_cost
 
 
 # ---------------------------------------------------------------------------
@@ -599,17 +600,18 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
     Each generation draws ``population`` candidates from ``fold_in(key, generation)``
     and costs them in one ``population_cost`` call (members spread over the devices).
     ``mean`` (values ``x``, default the box's centre in search coordinates) and
-    ``sigma`` (in the unit box) start the search. ``checkpoint``: a file path; the
+    ``sigma`` (in the unit box) start the search; a given ``mean`` is also the last
+    candidate of the first generation, so the result is never worse than the start. ``checkpoint``: a file path; the
     state is written there after every generation, and a search started with an
     existing checkpoint continues from it, with the same result as without a stop.
     ``progress(generation, best_cost)`` is called after each generation.
     """
     path = None if checkpoint is None else pathlib.Path(checkpoint)
-    u0 = np.full(space.size, 0.5) if mean is None else space.coordinates(mean)
+    u0 = np.full(space.size, 0.5) if mean is None else np.clip(space.coordinates(mean), 0, 1)
     if path is not None and path.exists():
         state, history = _load_state(path)
     else:
-        state, history = cma_init(np.clip(u0, 0.0, 1.0), sigma), []
+        state, history = cma_init(u0, sigma), []
     # Host arrays between the calls: a device array's sharding (the costs come back
     # spread over the devices) would make the next call compile again.
     host = functools.partial(jax.tree.map, np.asarray)
@@ -617,6 +619,8 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
     while int(state.generation) < generations:
         g = int(state.generation)
         U = host(cma_ask(state, jax.random.fold_in(key, g), population=population))
+        if g == 0 and mean is not None:
+            U[-1] = u0  # the start competes: the search never ends worse than it began
         costs = host(population_cost(space.params(U, base), objective)[0])
         state = host(cma_tell(state, U, costs))
         history.append(float(state.best_cost))
@@ -651,8 +655,8 @@ def refine(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
         return np.asarray(r), np.asarray(J)[:, :, pick] * space.scale(U)[:, None, :], \
             np.asarray(ok)
 
-    u, r, J, cost, its, evals, reason = levenberg_marquardt(
+    u, r, J, cost, its, evals, reason, cost0 = levenberg_marquardt(
         residuals, space.coordinates(x0), max_iter=max_iter, ftol=ftol, progress=progress)
     Jx = J / space.scale(u)
-    return Refinement(u, space.values(u), cost, its, evals, reason, J,
+    return Refinement(u, space.values(u), cost, cost0, its, evals, reason, J,
                       covariance(Jx, r), seen[u.tobytes()])

@@ -12,6 +12,8 @@ Steps (each a CMA-ES ``search`` from the step's start, then ``refine``):
 
 Then a **separate** set per trial: refinement alone from the single set, with
 ``T_p``, ``T_t`` and ``W`` held. Steps whose trials the experiment lacks are skipped.
+Re-identifying a known driver (``Options.refine_only``) replaces the steps by one
+refinement of all parameters but ``W`` over every trial (``REFINE_STEPS``).
 """
 
 from __future__ import annotations
@@ -37,11 +39,13 @@ SEPARATE_HELD = ("T_p", "T_t", "W")
 
 @dataclasses.dataclass(frozen=True)
 class Step:
-    """One step of Table 3: the trials it fits and the parameters it frees."""
+    """One step of Table 3: the trials it fits, the parameters it frees, and values
+    it sets before it starts (``hold``: name -> value)."""
 
     name: str
     trials: tuple[str, ...]
     free: tuple[str, ...]
+    hold: tuple[tuple[str, float], ...] = ()
 
 
 def _all_but(*held):
@@ -49,11 +53,15 @@ def _all_but(*held):
 
 
 PAPER_STEPS = (
-    Step("1", NO_PREVIEW_TRIALS, _all_but("T_t", "T_p")),
+    Step("1", NO_PREVIEW_TRIALS, _all_but("T_t", "T_p"),
+         hold=(("T_t", 0.0), ("T_p", NO_PREVIEW_T_P))),
     Step("2", NO_PREVIEW_TRIALS, _all_but("T_t", "T_p", "W")),
     Step("3", PREVIEW_TRIALS, ("V_p", "T_t", "T_p")),
     Step("4", NO_PREVIEW_TRIALS + PREVIEW_TRIALS, _all_but("T_t", "T_p", "W")),
 )
+# Re-identification of a known driver (``Options.refine_only``): one refinement of
+# every parameter but W over every trial, from the start given.
+REFINE_STEPS = (Step("all", NO_PREVIEW_TRIALS + PREVIEW_TRIALS, _all_but("W")),)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +162,7 @@ def run_step(objective: identify.Objective, params, step: Step, *, key, options:
     record.update(
         values=dict(zip(space.labels, res.x.tolist())),
         standard_errors=dict(zip(space.labels, res.standard_errors.tolist())),
-        correlation=res.correlation.tolist(), cost=res.cost,
+        correlation=res.correlation.tolist(), cost=res.cost, start_cost=res.start_cost,
         refinement={"iterations": res.iterations, "evaluations": res.evaluations,
                     "stopped": res.reason},
         seconds=time.perf_counter() - t0)
@@ -182,7 +190,7 @@ def _load(path: pathlib.Path):
 
 
 def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, key,
-                    options: Options = Options(), steps=PAPER_STEPS, separate: bool = True,
+                    options: Options = Options(), steps=None, separate: bool = True,
                     fixed_W: float | None = None, checkpoint_dir=None,
                     log: Callable = lambda msg: None) -> dict:
     """The whole procedure for one driver's ``experiment`` (§4.2, Table 3).
@@ -190,8 +198,9 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
     ``noise_models[name]``: each trial's Box-Jenkins model (its ``C, D`` weight eq. 13).
     ``start``: a parameter table (values or per-vehicle objects) giving the values
     of the parameters a step holds before any step has identified them (the searches
-    of step 1 start from the box's centre regardless); ``T_t`` and ``T_p`` are set to
-    0 and 0.1 s for steps 1-2. ``fixed_W``: hold ``W`` at this value throughout (the
+    start from the box's centre for parameters no step has identified yet).
+    ``steps``: default ``PAPER_STEPS`` (Table 3; step 1 sets ``T_t = 0``,
+    ``T_p = 0.1 s``), or ``REFINE_STEPS`` with ``options.refine_only``. ``fixed_W``: hold ``W`` at this value throughout (the
     averaged-data identification) instead of freeing it in step 1 and scaling it.
     ``checkpoint_dir``: every finished step (and every search generation) is written
     there, and a run with the same arguments continues from what it finds.
@@ -204,13 +213,14 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
     separate set (``"separate"``).
     """
     t0 = time.perf_counter()
+    if steps is None:
+        steps = REFINE_STEPS if options.refine_only else PAPER_STEPS
     objective = identify.make_objective(experiment, noise_models, window=options.window)
     ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir)
     if ckpt is not None:
         ckpt.mkdir(parents=True, exist_ok=True)
     vehicles = sorted({t.spec.vehicle_name for t in experiment.trials.values()})
     params = _params(start, vehicles)
-    params = {v: p.replace(T_t=0.0, T_p=NO_PREVIEW_T_P) for v, p in params.items()}
     if fixed_W is not None:
         params = {v: p.replace(W=fixed_W) for v, p in params.items()}
     out = {"steps": {}, "noise_ratio": None}
@@ -222,6 +232,7 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
             log(f"step {step.name}: skipped, the experiment has none of its trials")
             continue
         free = tuple(n for n in step.free if not (fixed_W is not None and n == "W"))
+        params = {v: p.replace(**dict(step.hold)) for v, p in params.items()}
         path = None if ckpt is None else ckpt / f"step{step.name}.json"
         saved, deltas = (None, None) if path is None else _load(path)
         if saved is not None:

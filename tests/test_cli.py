@@ -1,6 +1,8 @@
 """The command line: a small generate + simulate round trip, and every bad-input case
 giving one line naming the file, exit status 2 and nothing written."""
 
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxdriver.cli import compilation_cache_dir, main
-from jaxdriver.experiment import TABLE5
+from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5
 from jaxdriver.io import load_params
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
@@ -160,18 +162,34 @@ def test_exit_status_from_the_console_script(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def preview_experiment(tmp_path_factory):
-    """A9: slow vehicle with preview; Table 5's target shift T_t = 0.55 s makes the
-    driver steer well ahead of the target."""
-    out = tmp_path_factory.mktemp("bj") / "exp"
-    assert main(["generate", str(out), "--trials", "A9", "--seed", "2"]) == 0
+def demo_dir(tmp_path_factory):
+    """The study on A9 (slow vehicle with preview; Table 5's target shift T_t = 0.55 s
+    makes the driver steer well ahead of the target): generate, simulate, bj."""
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["demo", "--out", str(out), "--trials", "A9"]) == 0
+    (out / "printed.txt").write_text(printed.getvalue())
     return out
 
 
-def test_bj_writes_models_and_a_summary(preview_experiment, params_file, tmp_path, capsys):
+def test_demo_runs_the_study(demo_dir):
+    printed = (demo_dir / "printed.txt").read_text()
+    assert "Box-Jenkins bound" in printed and "A9  model" in printed
+    for sub in ("experiment", "simulation", "boxjenkins"):
+        assert (demo_dir / sub / "A9.csv" if sub != "boxjenkins"
+                else demo_dir / sub / "A9.json").exists()
+    bj = json.loads((demo_dir / "boxjenkins" / "summary.json").read_text())["trials"]
+    sim = json.loads((demo_dir / "simulation" / "summary.json").read_text())["trials"]
+    assert set(bj) == set(sim) == {"A9"}
+
+
+def test_bj_writes_models_and_a_summary(demo_dir, params_file, tmp_path, capsys):
+    experiment = demo_dir / "experiment"
     out = tmp_path / "bj"
-    assert main(["bj", str(preview_experiment), "--out", str(out)]) == 0
+    assert main(["bj", str(experiment), "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
+    assert summary == json.loads((demo_dir / "boxjenkins" / "summary.json").read_text())
     entry = summary["trials"]["A9"]
     assert entry["inputs"] == ["f_t"]  # A9 has no lateral or yaw forcing
     assert entry["nk"][0] < 0  # a lead: the previewed target is anticipated
@@ -180,40 +198,27 @@ def test_bj_writes_models_and_a_summary(preview_experiment, params_file, tmp_pat
     # 120 s trial the BJ loss is nearly flat in the lead, and a change of the data at
     # rounding level (5e-14) once moved the search from a 1.37 s to a 0.85 s lead, at a
     # 0.07 % higher loss, and the validation VAF from 36 to 28 (true model: 41).
-    assert main(["simulate", str(preview_experiment), "--params", str(params_file),
-                 "--out", str(tmp_path / "sim")]) == 0
-    data = np.genfromtxt(preview_experiment / "A9.csv", delimiter=",", names=True)
-    sim = np.genfromtxt(tmp_path / "sim" / "A9.csv", delimiter=",", names=True)["delta_sim"]
+    data = np.genfromtxt(experiment / "A9.csv", delimiter=",", names=True)
+    sim = np.genfromtxt(demo_dir / "simulation" / "A9.csv", delimiter=",",
+                        names=True)["delta_sim"]
     for key, window, slack in (("vaf_id", ID_WINDOW, 1.0), ("vaf_val", VAL_WINDOW, 15.0)):
         mask = window_mask(data["t"], window)
         assert entry[key] > vaf(data["delta"][mask], sim[mask]) - slack, key
     model = json.loads((out / "A9.json").read_text())
     assert set(model) >= {"B", "F", "C", "D", "nk", "noise_variance"}
     assert model["nk"] == entry["nk"] and len(model["F"][0]) == 6  # order 5, monic
-    assert "A9" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "A9" in printed
 
 
-def test_bj_without_measured_steering_is_one_clear_line(preview_experiment, tmp_path, capsys):
-    exp = copy_experiment(preview_experiment, tmp_path / "exp")
+def test_bj_without_measured_steering_is_one_clear_line(demo_dir, tmp_path, capsys):
+    exp = copy_experiment(demo_dir / "experiment", tmp_path / "exp")
     edit_csv(exp / "A9.csv", lambda ls: [",".join(x.split(",")[:5]) for x in ls])
     out = tmp_path / "bj"
     assert main(["bj", str(exp), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "trial A9 has no measured 'delta' column" in err[0], err
     assert not out.exists()
-
-
-def test_demo_runs_the_study(tmp_path, capsys):
-    """On A9, whose programs the tests above have compiled: the study's three stages."""
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--trials", "A9"]) == 0
-    for sub in ("experiment", "simulation", "boxjenkins"):
-        assert (out / sub / "A9.csv" if sub != "boxjenkins" else out / sub / "A9.json").exists()
-    bj = json.loads((out / "boxjenkins" / "summary.json").read_text())["trials"]
-    sim = json.loads((out / "simulation" / "summary.json").read_text())["trials"]
-    assert set(bj) == set(sim) == {"A9"}
-    printed = capsys.readouterr().out
-    assert "Box-Jenkins bound" in printed and "A9  model" in printed
 
 
 def test_compilation_cache_location():
@@ -249,11 +254,12 @@ def driver_experiment(tmp_path_factory):
 
 def test_identify_writes_parameters_results_and_resumes(driver_experiment, tmp_path, capsys):
     out = tmp_path / "id"
-    cmd = ["identify", str(driver_experiment), "--out", str(out), "--refine-only",
-           "--max-iter", "3"]
+    cmd = ["identify", str(driver_experiment), "--out", str(out), "--population", "4",
+           "--generations", "2", "--max-iter", "3"]
     assert main(cmd) == 0
     printed = capsys.readouterr()
-    assert "driver2   A3  VAF" in printed.out and "step 1: refinement iteration" in printed.err
+    assert "driver2   A3  VAF" in printed.out
+    assert "step 1: generation 2/2" in printed.err and "step 1: refinement iteration" in printed.err
     table = load_params(out / "params.json")
     assert (out / "driver2" / "params.json").read_text() == (out / "params.json").read_text()
     results = json.loads((out / "driver2" / "results.json").read_text())
@@ -284,7 +290,25 @@ def test_identify_writes_parameters_results_and_resumes(driver_experiment, tmp_p
     assert (out / "params.json").read_text() == before
 
 
-def test_identify_bad_input_writes_nothing(driver_experiment, tmp_path, capsys):
+def test_reidentify_from_a_start_by_gradients_alone(driver_experiment, tmp_path, capsys):
+    """``--start`` and ``--refine-only``: one refinement of every parameter but W over
+    all trials, from a start 10 % off the truth; it lowers the cost it starts from."""
+    truth = SYNTHETIC_DRIVERS[1]
+    start = {k: ({u: x * 1.1 for u, x in v.items()} if isinstance(v, dict) else v * 1.1)
+             for k, v in truth.items()}
+    (tmp_path / "start.json").write_text(json.dumps({**start, "W": truth["W"]}))
+    out = tmp_path / "re"
+    assert main(["identify", str(driver_experiment), "--out", str(out), "--start",
+                 str(tmp_path / "start.json"), "--refine-only", "--max-iter", "4"]) == 0
+    results = json.loads((out / "driver2" / "results.json").read_text())
+    assert set(results["steps"]) == {"all"} and results["noise_ratio"] is None
+    step = results["steps"]["all"]
+    assert "search" not in step and step["cost"] < step["start_cost"]
+    assert load_params(out / "params.json")["W"] == truth["W"]  # held
+
+
+def test_identify_bad_input_writes_nothing(driver_experiment, experiment_dir, tmp_path,
+                                           capsys):
     exp = copy_experiment(driver_experiment, tmp_path / "exp")
     edit_csv(exp / "A3.csv", lambda ls: [",".join(x.split(",")[:5]) for x in ls])
     out = tmp_path / "id"
@@ -292,8 +316,29 @@ def test_identify_bad_input_writes_nothing(driver_experiment, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "trial A3 has no measured 'delta' column" in err[0], err
     assert not out.exists()
-    short = tmp_path / "short"
-    assert main(["generate", str(short), "--trials", "A3", "--duration", "3", "--no-noise"]) == 0
-    assert main(["identify", str(short), "--out", str(out)]) == 2
+    assert main(["identify", str(experiment_dir), "--out", str(out)]) == 2  # 3 s trials
     assert "must cover the identification window" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_identify_several_drivers_and_their_averaged_data(driver_experiment, tmp_path):
+    """Two drivers on the same forcing: each identified, then their steering averaged
+    trial by trial and identified with W held at the mean of theirs."""
+    other = tmp_path / "driver3"
+    assert main(["generate", str(other), "--driver", "3", "--trials", "A3,A10", "--duration",
+                 "92", "--Ts", "0.05", "--seed", "4"]) == 0
+    out = tmp_path / "id"
+    assert main(["identify", str(driver_experiment), str(other), "--out", str(out),
+                 "--refine-only", "--max-iter", "2"]) == 0
+    W = [load_params(out / d / "params.json")["W"] for d in ("driver2", "driver3")]
+    averaged = json.loads((out / "averaged" / "results.json").read_text())
+    assert averaged["W_fixed"] == pytest.approx(np.mean(W), rel=1e-12)
+    assert load_params(out / "averaged" / "params.json")["W"] == averaged["W_fixed"]
+    assert not (out / "params.json").exists()  # only with a single experiment
+    # Other forcing cannot be averaged: one line, nothing written.
+    third = tmp_path / "driver4"
+    assert main(["generate", str(third), "--driver", "4", "--trials", "A3,A10", "--duration",
+                 "92", "--Ts", "0.05", "--seed", "5"]) == 0
+    assert main(["identify", str(driver_experiment), str(third), "--out",
+                 str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()

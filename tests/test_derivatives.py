@@ -2,9 +2,10 @@
 trials of a group one after the other by ``lax.map``, each member's own switch
 branches): forward mode (``prediction_jacobian``) against finite differences and
 against reverse mode, on a trial of each kind and vehicle, on and off the sample grid;
-infeasible members in a population. The programs are shared: one population Jacobian
-(``jacobian_population``), one population prediction for the finite differences, one
-gradient."""
+infeasible members in a population. One program serves them: a population Jacobian
+(``jacobian_population``) whose primal outputs are also the finite differences'
+predictions. (The Jacobian against plain jvps of its columns: test_identify.py, on a
+smaller experiment whose programs that file compiles anyway.)"""
 
 import functools
 
@@ -81,7 +82,6 @@ def cases():
     good = [member(False), member(True)]
     bad = [{v: p.replace(q_delta=np.nan) for v, p in good[0].items()},
            {v: p.replace(q_delta=0.0) for v, p in good[0].items()}]
-    preds, jacs = jd.jacobian_population(stack(good + bad), prepared)
     directions = [direction(g, off, seed=i) for i, (g, off) in
                   enumerate(zip(good, (False, True)))]
     steps = [(0.0, STEP, 2 * STEP), (STEP, -STEP)]  # one-sided on the grid, else central
@@ -90,14 +90,16 @@ def cases():
     # Each delay a hair below and above its grid value, and a tenth of a sample up.
     grid = [{u: p.replace(**{name: float(getattr(p, name)) + d}) for u, p in good[0].items()}
             for name in GRID for d in (-1e-9, 1e-9, 0.1 * TS)]
-    fd_preds = jd.predict_population(stack(shifted + grid), prepared)
-    return good, directions, preds, jacs, fd_preds
+    members = good + bad + shifted + grid
+    preds, jacs = jd.jacobian_population(stack(members), prepared)
+    fd_preds = jax.tree.map(lambda x: x[len(good + bad):], preds)
+    return good, directions, preds, jacs, fd_preds, stack(members)
 
 
 def test_continuous_across_grid_points():
     """The prediction is continuous in each delay at a grid point (MODEL.md §9), and a
     tenth of a sample moves it visibly (the parameter acts)."""
-    _, _, preds, _, fd = cases()
+    _, _, preds, _, fd, _ = cases()
     for k, name in enumerate(GRID):
         for n in NAMES:
             at = np.asarray(preds[n].delta[0])
@@ -112,7 +114,7 @@ def test_continuous_across_grid_points():
 
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_jacobian_matches_finite_differences(off_grid):
-    good, directions, preds, jacs, fd = cases()
+    good, directions, preds, jacs, fd, _ = cases()
     i = int(off_grid)
     columns, v = directions[i]
     assert columns == jd.parameter_columns(good[i])
@@ -148,7 +150,7 @@ def gradient():
 def test_forward_mode_equals_reverse_mode(off_grid):
     """``w' (J v) = (J' w)' v``, the gradient by reverse mode (the transposed tangent
     solves) against the Jacobian by forward mode."""
-    good, directions, _, jacs, _ = cases()
+    good, directions, _, jacs, _, _ = cases()
     i = int(off_grid)
     columns, v = directions[i]
     w, grad_fn = gradient()
@@ -160,36 +162,13 @@ def test_forward_mode_equals_reverse_mode(off_grid):
     assert abs(forward - reverse) <= 1e-10 * abs(reverse), (forward, reverse)
 
 
-def test_jacobian_equals_the_jvps_of_its_columns():
-    """One column of the batched-tangent Jacobian against a plain ``jax.jvp`` of
-    ``predict_experiment`` along that column (a shared parameter moves both vehicles;
-    q_delta of one vehicle moves only its trials)."""
-    good, _, _, jacs, _ = cases()
-    prepared = experiment()
-    columns = jd.parameter_columns(good[1])
-    jvp = jax.jit(lambda q, t: jax.jvp(lambda x: {n: p.delta for n, p in
-                                                  jd.predict_experiment(x, prepared).items()},
-                                       (q,), (t,))[1])
-    for col in (("q_delta", "fast"), ("tau_ve", None)):
-        j = columns.index(col)
-        name, vehicle = col
-        tangent = {u: jax.tree.map(jnp.zeros_like, p).replace(
-            **{name: float(vehicle in (None, u))}) for u, p in good[1].items()}
-        dy = jvp(good[1], tangent)
-        for n in NAMES:
-            column, plain = np.asarray(jacs[n][1][:, j]), np.asarray(dy[n])
-            assert np.abs(plain - column).max() <= 1e-12 * np.abs(plain).max(), (col, n)
-            moves = vehicle is None or TRIALS[n].vehicle_name == vehicle
-            assert (np.abs(plain).max() > 0) == moves, (col, n)
-
-
 def test_infeasible_members_are_flagged_and_have_finite_zero_jacobians():
-    _, _, preds, jacs, _ = cases()
+    _, _, preds, jacs, _, _ = cases()
     for n in NAMES:
-        assert list(np.asarray(preds[n].ok)) == [True, True, False, False]
+        assert list(np.asarray(preds[n].ok[:4])) == [True, True, False, False]
         J = np.asarray(jacs[n])
         assert np.all(np.isfinite(J)) and np.all(np.isfinite(np.asarray(preds[n].delta)))
-        assert np.all(J[2:] == 0.0)
+        assert np.all(J[2:4] == 0.0)
         assert np.abs(J[0]).max() > 0
 
 
@@ -201,11 +180,9 @@ def test_parameter_columns():
         jd.parameter_columns(("fast",), ("q_delta", "tau"))
 
 
-def test_population_verbs_compile_once():
+def test_population_jacobian_compiles_once():
     """A second call with the same shapes reuses the compiled program."""
-    good, _, _, _, _ = cases()
-    pop = stack([good[1]] * 17)
-    jd.predict_population(pop, experiment())
-    compiled = jd.predict_population._cache_size()
-    jd.predict_population(jax.tree.map(lambda x: x * 1.01, pop), experiment())
-    assert jd.predict_population._cache_size() == compiled
+    *_, members = cases()
+    compiled = jd.jacobian_population._cache_size()
+    jd.jacobian_population(jax.tree.map(lambda x: x * 1.01, members), experiment())
+    assert jd.jacobian_population._cache_size() == compiled

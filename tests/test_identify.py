@@ -12,8 +12,14 @@ import pytest
 import scipy.signal
 
 from jaxdriver import identify
-from jaxdriver.experiment import TABLE5
-from jaxdriver.simulate import generate_experiment, params_by_vehicle
+from jaxdriver.experiment import TABLE5, TRIALS
+from jaxdriver.simulate import (
+    generate_experiment,
+    parameter_columns,
+    params_by_vehicle,
+    predict_experiment,
+    predict_population,
+)
 
 WINDOW = (5.0, 20.0)
 FREE = ("q_delta", "w_nm", "tau_vi")  # four columns: q_delta per vehicle
@@ -169,3 +175,41 @@ def test_search_space():
         space.check_inside([0.1, 0.2, -0.3, 50.0])
     with pytest.raises(ValueError, match="unknown parameter"):
         identify.SearchSpace.of(("nope",), ("fast",))
+
+
+def test_jacobian_equals_the_jvps_of_its_columns(setup):
+    """The residuals' Jacobian (batched tangents against one primal, the production
+    path of the refinement) column by column against a plain ``jax.jvp`` of
+    ``predict_experiment`` weighted the same way: a shared parameter moves both
+    vehicles' trials, q_delta of one vehicle only its own."""
+    _, _, obj, base, _ = setup
+    every = parameter_columns(base)
+    members = jax.tree.map(lambda x: jnp.stack([x, x]), base)
+    r, J, ok, _ = identify.population_residuals(members, obj)
+    jvp = jax.jit(lambda q, t: jax.jvp(lambda x: {n: p.delta for n, p in
+                                                  predict_experiment(x, obj.prepared).items()},
+                                       (q,), (t,))[1])
+    for col in (("q_delta", "fast"), ("tau_ve", None)):
+        name, vehicle = col
+        tangent = {u: jax.tree.map(jnp.zeros_like, p).replace(
+            **{name: float(vehicle in (None, u))}) for u, p in base.items()}
+        dy = obj.error_jacobians({n: d[:, None] for n, d in jvp(base, tangent).items()})
+        rows = 0
+        for n in obj.names:
+            plain = np.asarray(dy[n][:, 0]) * np.sqrt(float(obj.weights[n]) / dy[n].shape[0])
+            column = np.asarray(J[0, rows:rows + plain.size, every.index(col)])
+            rows += plain.size
+            assert np.abs(plain - column).max() <= 1e-12 * np.abs(plain).max(), (col, n)
+            moves = vehicle is None or TRIALS[n].vehicle_name == vehicle
+            assert (np.abs(plain).max() > 0) == moves, (col, n)
+
+
+def test_population_prediction_compiles_once(setup):
+    """``predict_population`` called again with the same shapes (an evolution
+    strategy's loop) reuses its compiled program."""
+    _, _, obj, base, _ = setup
+    pop = jax.tree.map(lambda x: jnp.stack([x] * 3), base)
+    predict_population(pop, obj.prepared)
+    compiled = predict_population._cache_size()
+    predict_population(jax.tree.map(lambda x: x * 1.01, pop), obj.prepared)
+    assert predict_population._cache_size() == compiled

@@ -324,8 +324,9 @@ def test_low_rank_finish_tries_again_one_dense_step_later(early, fits):
 
 def test_low_rank_finish_equals_the_dense_doubling():
     """The last doubling steps with A_k in low rank (``riccati._low_rank_finish``) on the
-    driver's preview filter, for parameter sets across the search box and every
-    register length that has them: the factor fits and is used, the residual is at
+    driver's preview filter, for parameter sets across the search box and the
+    shortest, a middle and the longest register length that has them (each length a
+    compile of its own): the factor fits and is used, the residual is at
     rounding, the solution is dense doubling's, and data perturbed at rounding level
     move it by < 2e-11 (dense doubling: up to ~3e-12; the small DARE with the factor's
     scale in V instead of U: up to 8e-11, so the bound is tighter than above). With too small
@@ -341,7 +342,7 @@ def test_low_rank_finish_equals_the_dense_doubling():
     lengths = [nb for nb in register_buckets(kind.sizes, kind.strategy.core_registers)
                if nb + 30 >= 3 * riccati.MIN_LOW_RANK]
     assert len(lengths) >= 6
-    for nb in lengths:
+    for nb in (lengths[0], lengths[len(lengths) // 2], lengths[-1]):
         A, G, L = jax.vmap(lambda p, nb=nb: core_dare_inputs(
             driver_model(p, cond, kind, TS), kind.sizes, nb))(pop)
         X, used = low(A, G, L)

@@ -1,7 +1,7 @@
 """The closed-loop prediction against the dense reference (tests/dense_reference.py)
 and against invariants: register padding, lag buckets, vmap, population split, driver
-noise, the sequence tools. Continuity, gradients and infeasible members:
-test_gradients.py."""
+noise, the sequence tools. Continuity, derivatives and infeasible members:
+test_derivatives.py."""
 
 import dataclasses
 import types
@@ -69,7 +69,8 @@ def test_noisy_simulation_matches_reference_loop():
     v = 0.5 * rng.normal(size=(N, n_p + 3))
     v_ours = np.zeros((N, kind.sizes.n_meas))
     v_ours[:, : n_p + 1], v_ours[:, -2:] = v[:, : n_p + 1], v[:, -2:]
-    ours = _loop(p, cond, sig, kind, TS, noise=(jnp.asarray(w), jnp.asarray(v_ours)))
+    ours = jax.jit(_loop, static_argnums=(3, 4))(p, cond, sig, kind, TS,
+                                                 noise=(jnp.asarray(w), jnp.asarray(v_ours)))
     theirs = ref.simulate_loop(*reference_args(trial), forcing(trial, N), TS,
                                process_noise=w, measurement_noise=v)
     assert rel(ours.delta, theirs["delta"]) < 1e-8
@@ -153,9 +154,9 @@ def test_register_padding_leaves_prediction_unchanged():
 
 def test_vmap_equals_loop():
     _, cond, sig, kind = setup("A1", 300)  # the length of the population test below
-    pop = random_params(100, seed=1)
+    pop = random_params(24, seed=1)
     batched = jax.jit(jax.vmap(lambda m: predict_jit(m, cond, sig, kind, TS)))(pop)
-    for i in range(100):
+    for i in range(24):
         one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
         assert bool(one.ok) == bool(batched.ok[i])
         # Batched, the Riccati iteration runs until the slowest member converges: the

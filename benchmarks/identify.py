@@ -1,0 +1,115 @@
+"""Identification benchmark (issue 35): wall time of ``jaxdriver identify`` for one
+synthetic driver, cold (a fresh compilation cache) and warm (the same cache again),
+each in a fresh process, with the seconds per step and the recovery of the true
+parameters; and the re-identification (``--start`` within 20 % of the truth,
+``--refine-only``) warm.
+
+    python benchmarks/identify.py [--driver 2] [--duration 120] [--trials A1,...]
+                                  [--population 16] [--generations 40] [--seed 0]
+
+Writes benchmarks/results/identify.json. The experiment is ``jaxdriver generate
+--driver N`` (driver noise on) at Ts = 0.01.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def run(args, env) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "jaxdriver.cli", *map(str, args)], check=True,
+                   env=env, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def relative_errors(found: dict, truth: dict, vehicles) -> dict:
+    """Per parameter (and vehicle): relative error, or absolute for delays and times."""
+    out = {}
+    for name, value in truth.items():
+        for v in vehicles:
+            t = value[v] if isinstance(value, dict) else value
+            f = found[name][v] if isinstance(found[name], dict) else found[name]
+            key = f"{name} ({v})" if isinstance(value, dict) else name
+            if key in out:
+                continue
+            absolute = name in ("tau_vi", "tau_ve", "T_t", "T_p")
+            out[key] = {"true": t, "found": f,
+                        "error_s" if absolute else "relative_error":
+                            (f - t) if absolute else (f - t) / t}
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--driver", type=int, default=2)
+    ap.add_argument("--duration", type=float, default=120.0)
+    ap.add_argument("--trials", default=None)
+    ap.add_argument("--population", type=int, default=16)
+    ap.add_argument("--generations", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/identify.json")
+    args = ap.parse_args()
+    import jax
+
+    from jaxdriver.experiment import SYNTHETIC_DRIVERS
+
+    truth = SYNTHETIC_DRIVERS[args.driver - 1]
+    work = Path(tempfile.mkdtemp(prefix="jaxdriver-identify-"))
+    env = {**os.environ, "JAXDRIVER_CACHE_DIR": str(work / "cache")}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    exp = work / f"driver{args.driver}"
+    gen = ["generate", exp, "--driver", args.driver, "--seed", args.seed,
+           "--duration", args.duration]
+    if args.trials:
+        gen += ["--trials", args.trials]
+    run(gen, {**env, "JAXDRIVER_CACHE_DIR": ""})
+    run(["bj", exp, "--out", work / "bj"], env)
+    ident = ["identify", exp, "--bj", work / "bj", "--population", args.population,
+             "--generations", args.generations, "--seed", args.seed]
+    result = {"config": {**vars(args), "out": str(args.out), "Ts": 0.01,
+                         "machine": platform.processor() or platform.machine(),
+                         "cpus": os.cpu_count(), "jax": jax.__version__,
+                         "date": time.strftime("%Y-%m-%d")}}
+    for label in ("cold", "warm"):
+        out = work / f"id_{label}"
+        seconds = run(ident + ["--out", out], env)
+        res = json.loads((out / exp.name / "results.json").read_text())
+        result[label] = {"wall_s": seconds,
+                         "steps": {k: {"seconds": s["seconds"], "cost": s["cost"],
+                                       "refinement": s["refinement"],
+                                       "search": s.get("search")}
+                                   for k, s in res["steps"].items()},
+                         "separate_s": sum(s["seconds"] for s in res["separate"].values())}
+        print(f"{label}: {seconds:.0f} s", flush=True)
+    vehicles = sorted({"fast", "slow"})
+    result["recovery"] = relative_errors(res["params"], truth, vehicles)
+    result["vaf"] = res["vaf"]
+    result["noise_ratio"] = res["noise_ratio"]
+    # Re-identification: a start within 20 % of the truth, gradients alone.
+    start = {k: ({v: x * (1.2 if i % 2 else 0.85) for v, x in val.items()}
+                 if isinstance(val, dict) else val * (1.2 if i % 2 else 0.85))
+             for i, (k, val) in enumerate(truth.items())}
+    (work / "start.json").write_text(json.dumps(start))
+    seconds = run(ident + ["--out", work / "re", "--start", work / "start.json",
+                           "--refine-only"], env)
+    result["reidentify_warm_s"] = seconds
+    print(f"re-identification (warm, refine only): {seconds:.0f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
