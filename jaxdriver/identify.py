@@ -620,6 +620,7 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
         g = int(state.generation)
         U = host(cma_ask(state, jax.random.fold_in(key, g), population=population))
         if g == 0 and mean is not None:
+            U = U.copy()
             U[-1] = u0  # the start competes: the search never ends worse than it began
         costs = host(population_cost(space.params(U, base), objective)[0])
         state = host(cma_tell(state, U, costs))
@@ -658,5 +659,8 @@ def refine(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
     u, r, J, cost, its, evals, reason, cost0 = levenberg_marquardt(
         residuals, space.coordinates(x0), max_iter=max_iter, ftol=ftol, progress=progress)
     Jx = J / space.scale(u)
+    # The rows of trials that do not count are zeros: not samples.
+    rows = np.concatenate([np.full(objective.windows[n][1] - objective.windows[n][0],
+                                   float(objective.weights[n]) > 0) for n in objective.names])
     return Refinement(u, space.values(u), cost, cost0, its, evals, reason, J,
-                      covariance(Jx, r), seen[u.tobytes()])
+                      covariance(Jx[rows], r[rows]), seen[u.tobytes()])

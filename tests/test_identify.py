@@ -140,6 +140,11 @@ def test_search_reaches_the_basin_and_resumes(setup, tmp_path):
     res = identify.refine(obj, space, base, full.x)
     np.testing.assert_allclose(res.x, space.read(base), rtol=1e-3)
 
+    # Started at the truth, the search keeps it: the mean is a candidate.
+    kept = identify.search(obj, space, base, key=key, population=8, generations=1,
+                           mean=space.read(base), sigma=0.2)
+    np.testing.assert_allclose(kept.x, space.read(base), rtol=1e-12)
+
     ckpt = tmp_path / "search.npz"
     stopped = identify.search(obj, space, base, key=key, population=8, generations=5,
                               checkpoint=ckpt)
