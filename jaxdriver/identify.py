@@ -124,6 +124,10 @@ class Objective(eqx.Module):
             out[name] = self._filter(name, jacobians[name])[start:stop]
         return out
 
+    def active(self) -> dict:
+        """The trials that count (weight > 0): the others skip their estimator."""
+        return {n: self.weights[n] > 0 for n in self.names}
+
     def _ok(self, preds):
         """Every trial that counts has a prediction."""
         return jnp.all(jnp.stack([preds[n].ok | (self.weights[n] == 0) for n in self.names]))
@@ -139,7 +143,7 @@ class Objective(eqx.Module):
         the mean over trials), and ``ok``: every trial that counts has a prediction.
         A failed member costs ``FAILED_COST_FACTOR`` times ``reference_cost()`` (finite,
         never NaN)."""
-        preds = predict_experiment(params, self.prepared)
+        preds = predict_experiment(params, self.prepared, self.active())
         eps = self.errors({k: p.delta for k, p in preds.items()})
         c = sum(self.weights[n] * jnp.mean(jnp.where(self.weights[n] > 0, eps[n], 0.0) ** 2)
                 for n in self.names)
@@ -328,7 +332,7 @@ def population_residuals(params: dict[str, DriverParams], objective: Objective):
     compiled program. ``ok`` (``(P,)``): every trial that counts has a prediction (else
     ``r`` and ``J`` are zeros). ``deltas[name]`` (``(P, N)``): the predictions.
     """
-    preds, jacs = jacobian_population(params, objective.prepared)
+    preds, jacs = jacobian_population(params, objective.prepared, objective.active())
 
     def member(pred, jac):
         eps = objective.errors({k: p.delta for k, p in pred.items()})
@@ -492,7 +496,7 @@ def covariance(J: np.ndarray, r: np.ndarray, *, max_lag: int = 200) -> np.ndarra
 
 
 def levenberg_marquardt(residuals: Callable, u0, *, lower=0.0, upper=1.0, max_iter: int = 50,
-           ftol: float = 1e-10, xtol: float = 1e-8, gtol: float = 1e-8,
+           ftol: float = 1e-7, xtol: float = 1e-8, gtol: float = 1e-8,
            damping: float = 1e-3, progress: Callable | None = None):
     """Bounded Levenberg-Marquardt from ``u0`` (``(p,)``) in the box
     ``[lower, upper]``.
@@ -635,7 +639,7 @@ def search(objective: Objective, space: SearchSpace, base: dict[str, DriverParam
 
 
 def refine(objective: Objective, space: SearchSpace, base: dict[str, DriverParams], start,
-           *, max_iter: int = 50, ftol: float = 1e-10, progress: Callable | None = None
+           *, max_iter: int = 50, ftol: float = 1e-7, progress: Callable | None = None
            ) -> Refinement:
     """Bounded Levenberg-Marquardt on the weighted residuals of eq. 13 from ``start``
     (values ``x`` of the free parameters, ``(p,)``), with the exact Jacobian

@@ -662,13 +662,15 @@ def params_by_vehicle(table: dict, vehicles) -> dict[str, DriverParams]:
 
 
 @jax.jit
-def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperiment
-                       ) -> dict[str, Prediction]:
+def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperiment,
+                       active: dict | None = None) -> dict[str, Prediction]:
     """``delta_sim`` of every trial; ``params`` maps vehicle name to parameters.
 
     Compiled once per ``prepared``'s structure (its arrays are arguments, not
     constants). Pure in ``params``: vmap (over a population axis of the fields), grad
-    and jvp apply.
+    and jvp apply. ``active`` (trial name -> bool, data): a trial marked False skips
+    its estimator (a ``cond``; under vmap over members both branches run) and comes
+    back with ``ok = False`` and meaningless values; default every trial.
     """
     Ts = prepared.Ts
     out = {}
@@ -683,7 +685,17 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
-        est = jax.lax.map(lambda a, kind=g.kind: _estimator(*a, kind, Ts), (p, g.cond, g.sig))
+        on = (jnp.ones(len(g.names), bool) if active is None
+              else jnp.stack([jnp.asarray(active[n], bool) for n in g.names]))
+
+        def estimate(a, kind=g.kind):
+            p_i, c_i, s_i, on_i = a
+            run = lambda: _estimator(p_i, c_i, s_i, kind, Ts)
+            skip = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                        jax.eval_shape(run))
+            return jax.lax.cond(on_i, run, skip)
+
+        est = jax.lax.map(estimate, (p, g.cond, g.sig, on))
         pred = jax.vmap(functools.partial(_closed_loop, kind=g.kind, Ts=Ts))(
             g.sig, h_spectra=h, est=est)
         for i, name in enumerate(g.names):
@@ -705,8 +717,8 @@ def parameter_columns(vehicles, free=PARAM_NAMES) -> tuple[tuple[str, str | None
 
 
 @functools.partial(jax.jit, static_argnames=("free",))
-def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
-                        free: tuple[str, ...] = PARAM_NAMES):
+def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExperiment,
+                        active: dict | None = None, *, free: tuple[str, ...] = PARAM_NAMES):
     """``delta_sim`` of every trial and its Jacobian ``d delta_sim / d theta``.
 
     ``theta`` are the ``parameter_columns(params, free)`` (shared parameters move every
@@ -716,7 +728,7 @@ def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExper
 
     Returns ``(predictions, jacobians)``: ``predictions`` as ``predict_experiment``'s,
     ``jacobians[name]`` shaped ``(N, n_columns)``, zero where the trial's prediction
-    failed (``ok`` False).
+    failed (``ok`` False). ``active``: as ``predict_experiment``'s.
     """
     columns = parameter_columns(params, free)
 
@@ -728,7 +740,7 @@ def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExper
     tangents = jax.tree.map(lambda *x: jnp.stack(x), *(basis(*c) for c in columns))
 
     def deltas(q):
-        preds = predict_experiment(q, prepared)
+        preds = predict_experiment(q, prepared, active)
         return {k: v.delta for k, v in preds.items()}, preds
 
     def push(t):
@@ -832,16 +844,19 @@ def map_population(fn, params, *args, batch_size: int = 1):
 
 
 @functools.partial(jax.jit, static_argnames=("batch_size",))
-def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
-                       batch_size: int = 1) -> dict[str, Prediction]:
+def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment,
+                       active: dict | None = None, *, batch_size: int = 1
+                       ) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
     population axis (see ``map_population``). Compiled once per shapes."""
-    return map_population(predict_experiment, params, prepared, batch_size=batch_size)
+    return map_population(predict_experiment, params, prepared, active,
+                          batch_size=batch_size)
 
 
 @functools.partial(jax.jit, static_argnames=("free", "batch_size"))
-def jacobian_population(params: dict[str, DriverParams], prepared: PreparedExperiment, *,
-                        free: tuple[str, ...] = PARAM_NAMES, batch_size: int = 1):
+def jacobian_population(params: dict[str, DriverParams], prepared: PreparedExperiment,
+                        active: dict | None = None, *, free: tuple[str, ...] = PARAM_NAMES,
+                        batch_size: int = 1):
     """``prediction_jacobian`` for a population (see ``map_population``)."""
     return map_population(functools.partial(prediction_jacobian, free=free), params,
-                          prepared, batch_size=batch_size)
+                          prepared, active, batch_size=batch_size)

@@ -96,6 +96,10 @@ def test_trial_weights(setup):
     np.testing.assert_allclose(cost[0], ref, rtol=1e-10)
     n3 = obj.windows["A3"][1] - obj.windows["A3"][0]
     assert np.all(r[0, n3:] == 0) and np.all(r[0, :n3] != 0)
+    # A10 no longer counts and skips its estimator; A3's prediction is unchanged.
+    _, _, _, every = identify.population_residuals(params, obj)
+    np.testing.assert_allclose(deltas["A3"], every["A3"], rtol=0, atol=1e-15)
+    assert np.abs(np.asarray(every["A10"] - deltas["A10"])).max() > 0
     with pytest.raises(ValueError, match="not trials of the objective"):
         obj.for_trials(["A7"])
 
