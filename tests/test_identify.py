@@ -194,7 +194,8 @@ def test_jacobian_equals_the_jvps_of_its_columns(setup):
     _, _, obj, base, _ = setup
     every = parameter_columns(base)
     members = jax.tree.map(lambda x: jnp.stack([x, x]), base)
-    r, J, ok, _ = identify.population_residuals(members, obj)
+    _, J, ok, _ = identify.population_residuals(members, obj)
+    assert np.all(ok)
     jvp = jax.jit(lambda q, t: jax.jvp(lambda x: {n: p.delta for n, p in
                                                   predict_experiment(x, obj.prepared).items()},
                                        (q,), (t,))[1])
