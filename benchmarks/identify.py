@@ -1,8 +1,7 @@
 """Identification benchmark (issue 35): wall time of ``jaxdriver identify`` for one
-synthetic driver, cold (a fresh compilation cache) and warm (the same cache again),
-each in a fresh process, with the seconds per step and the recovery of the true
-parameters; and the re-identification (``--start`` within 20 % of the truth,
-``--refine-only``) warm.
+synthetic driver in a fresh process (compiling: the command keeps no compiled programs
+on disk), with the seconds per step and the recovery of the true parameters; and the
+re-identification (``--start`` within 20 % of the truth, ``--refine-only``).
 
     python benchmarks/identify.py [--driver 2] [--duration 120] [--trials A1,...]
                                   [--population 16] [--generations 40] [--seed 0]
@@ -82,7 +81,9 @@ def main():
                          "machine": platform.processor() or platform.machine(),
                          "cpus": os.cpu_count(), "jax": jax.__version__,
                          "date": time.strftime("%Y-%m-%d")}}
-    for label in ("cold", "warm"):
+    # "warm" would load the programs from the on-disk cache, which identify turns off
+    # (a cached 14-trial residual program crashed XLA): one run, compiling.
+    for label in ("cold",):
         out = work / f"id_{label}"
         seconds = run(ident + ["--out", out], env)
         res = json.loads((out / exp.name / "results.json").read_text())
@@ -104,8 +105,8 @@ def main():
     (work / "start.json").write_text(json.dumps(start))
     seconds = run(ident + ["--out", work / "re", "--start", work / "start.json",
                            "--refine-only"], env)
-    result["reidentify_warm_s"] = seconds
-    print(f"re-identification (warm, refine only): {seconds:.0f} s")
+    result["reidentify_s"] = seconds
+    print(f"re-identification (refine only, compiling): {seconds:.0f} s")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")

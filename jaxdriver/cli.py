@@ -301,7 +301,13 @@ def _identify_one(driver: str, exp: Experiment, exp_dir, bj_dir, args, start, op
 
 
 def cmd_identify(args) -> None:
+    import jax
+
     from jaxdriver.procedure import Options
+
+    # Loaded from the on-disk cache, the 14-trial residual program crashed XLA (SIGSEGV,
+    # jax 0.9.2; docs/performance.md): identify compiles afresh each run.
+    jax.config.update("jax_enable_compilation_cache", False)
 
     exps = {}
     for d in args.exp_dirs:
