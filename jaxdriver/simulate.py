@@ -685,17 +685,20 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
-        on = (jnp.ones(len(g.names), bool) if active is None
-              else jnp.stack([jnp.asarray(active[n], bool) for n in g.names]))
+        if active is None:
+            est = jax.lax.map(lambda a, kind=g.kind: _estimator(*a, kind, Ts),
+                              (p, g.cond, g.sig))
+        else:  # the cond about doubles the compile: only where trials are left out
+            on = jnp.stack([jnp.asarray(active[n], bool) for n in g.names])
 
-        def estimate(a, kind=g.kind):
-            p_i, c_i, s_i, on_i = a
-            run = lambda: _estimator(p_i, c_i, s_i, kind, Ts)
-            skip = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
-                                        jax.eval_shape(run))
-            return jax.lax.cond(on_i, run, skip)
+            def estimate(a, kind=g.kind):
+                p_i, c_i, s_i, on_i = a
+                run = lambda: _estimator(p_i, c_i, s_i, kind, Ts)
+                skip = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                            jax.eval_shape(run))
+                return jax.lax.cond(on_i, run, skip)
 
-        est = jax.lax.map(estimate, (p, g.cond, g.sig, on))
+            est = jax.lax.map(estimate, (p, g.cond, g.sig, on))
         pred = jax.vmap(functools.partial(_closed_loop, kind=g.kind, Ts=Ts))(
             g.sig, h_spectra=h, est=est)
         for i, name in enumerate(g.names):
