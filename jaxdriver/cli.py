@@ -153,44 +153,15 @@ def cmd_simulate(args) -> None:
             print(f"{name:>4}  VAF {e['vaf']:6.2f} %")
 
 
-def cmd_bj(args) -> None:
+def _fit_bj(exp: Experiment, exp_dir) -> tuple[dict, dict, dict]:
+    """Box-Jenkins fit of each trial: ``(models, files, summary)``, ``files`` those of
+    a ``bj`` output (``<trial>.json`` and ``summary.json``)."""
     from jaxdriver.boxjenkins import fit_trial, trial_delay_ranges
-
-    exp = io.load_experiment(args.exp_dir)
-    files, summary = {}, {"Ts": exp.Ts, "trials": {}}
-    for name, trial in exp.trials.items():
-        if trial.delta is None:
-            raise io.InputError(f"{args.exp_dir}: trial {name} has no measured 'delta' column")
-        _log(f"Box-Jenkins {name} ...")
-        forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
-        try:
-            model, entry = fit_trial(exp.time(name), trial.delta, forcing,
-                                     nk_range=trial_delay_ranges(exp.Ts, trial.spec.uses_preview))
-        except ValueError as e:
-            raise io.InputError(f"{args.exp_dir}: trial {name}: {e}") from None
-        files[f"{name}.json"] = io.json_text(model.to_dict())
-        summary["trials"][name] = entry
-    files["summary.json"] = io.json_text(summary)
-    io.write_files(args.out, files)
-    for name, e in summary["trials"].items():
-        val = "   n/a" if e.get("vaf_val") is None else f"{e['vaf_val']:6.2f}"
-        print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {val} %")
-
-
-def _noise_models(exp: Experiment, exp_dir, bj_dir, out_dir) -> dict:
-    """Each trial's Box-Jenkins model: read from ``bj_dir`` (a ``jaxdriver bj``
-    output) or fitted now and written under ``out_dir / "boxjenkins"``."""
-    from jaxdriver.boxjenkins import BoxJenkinsModel, fit_trial, trial_delay_ranges
 
     models, files, summary = {}, {}, {"Ts": exp.Ts, "trials": {}}
     for name, trial in exp.trials.items():
-        if bj_dir is not None:
-            path = Path(bj_dir) / f"{name}.json"
-            try:
-                models[name] = BoxJenkinsModel.from_dict(io.read_json(path))
-            except (ValueError, TypeError, KeyError) as e:
-                raise io.InputError(f"{path}: not a Box-Jenkins model ({e})") from None
-            continue
+        if trial.delta is None:
+            raise io.InputError(f"{exp_dir}: trial {name} has no measured 'delta' column")
         _log(f"Box-Jenkins {name} ...")
         forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
         try:
@@ -201,9 +172,35 @@ def _noise_models(exp: Experiment, exp_dir, bj_dir, out_dir) -> dict:
         models[name] = model
         files[f"{name}.json"] = io.json_text(model.to_dict())
         summary["trials"][name] = entry
-    if files:
-        files["summary.json"] = io.json_text(summary)
+    files["summary.json"] = io.json_text(summary)
+    return models, files, summary
+
+
+def cmd_bj(args) -> None:
+    exp = io.load_experiment(args.exp_dir)
+    _, files, summary = _fit_bj(exp, args.exp_dir)
+    io.write_files(args.out, files)
+    for name, e in summary["trials"].items():
+        val = "   n/a" if e.get("vaf_val") is None else f"{e['vaf_val']:6.2f}"
+        print(f"{name:>4}  VAF id {e['vaf_id']:6.2f} %  val {val} %")
+
+
+def _noise_models(exp: Experiment, exp_dir, bj_dir, out_dir) -> dict:
+    """Each trial's Box-Jenkins model: read from ``bj_dir`` (a ``jaxdriver bj``
+    output) or fitted now and written under ``out_dir / "boxjenkins"``."""
+    from jaxdriver.boxjenkins import BoxJenkinsModel
+
+    if bj_dir is None:
+        models, files, _ = _fit_bj(exp, exp_dir)
         io.write_files(Path(out_dir) / "boxjenkins", files)
+        return models
+    models = {}
+    for name in exp.trials:
+        path = Path(bj_dir) / f"{name}.json"
+        try:
+            models[name] = BoxJenkinsModel.from_dict(io.read_json(path))
+        except (ValueError, TypeError, KeyError) as e:
+            raise io.InputError(f"{path}: not a Box-Jenkins model ({e})") from None
     return models
 
 
