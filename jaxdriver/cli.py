@@ -2,11 +2,13 @@
 sensory dynamics (optimal control and Kalman filtering through vision, canals and
 otoliths), in JAX.
 
-    jaxdriver demo [--out DIR] [--seed N] [--trials A1,A7]   the built-in study
+    jaxdriver demo [--out DIR] [--quick] [--resume]   the built-in study, figures, report
     jaxdriver generate OUT_DIR [--params P.json] [--trials A1,A7] [--seed N]
                        [--duration 120] [--Ts 0.01] [--noise/--no-noise]
     jaxdriver simulate EXP_DIR --params P.json --out OUT_DIR [--Ts TS]
     jaxdriver bj EXP_DIR --out OUT_DIR
+    jaxdriver identify EXP_DIR [EXP_DIR ...] --out OUT_DIR [--resume] ...
+    jaxdriver report RESULTS_DIR [--out DIR]
 
 Bad input gives one line naming the file and the problem, exit status 2.
 
@@ -17,7 +19,6 @@ command run again on data of the same shape skips most of its compile time.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -239,6 +240,19 @@ def _vaf_table(exp: Experiment, single: dict, separate: dict, bj_models: dict) -
     return out
 
 
+def _prediction_arrays(exp: Experiment, preds: dict) -> dict:
+    """Per trial ``<trial>_<column>``: its time, forcing and measured steering and the
+    single and separate sets' predictions, for `jaxdriver report`."""
+    out = {}
+    for name, trial in exp.trials.items():
+        cols = {"t": exp.time(name), "f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w,
+                "delta": trial.delta, "separate": preds["separate"].get(name)}
+        if preds["single"] is not None:
+            cols["single"] = preds["single"][name]
+        out.update({f"{name}_{k}": np.asarray(v) for k, v in cols.items() if v is not None})
+    return out
+
+
 def _averaged(exps: dict) -> Experiment:
     """The drivers' measured steering averaged trial by trial, over the trials all
     experiments share; their forcing must be the same (the paper's drivers drove the
@@ -269,9 +283,15 @@ def _identify_one(driver: str, exp: Experiment, exp_dir, bj_dir, args, start, op
     import jax
 
     from jaxdriver.procedure import identify_driver
+    from jaxdriver.report import PREDICTIONS_FILE
 
     out = Path(args.out)
     ddir = out / driver
+    if args.resume and (ddir / "results.json").exists() and (ddir / PREDICTIONS_FILE).exists():
+        _log(f"[{driver}] identification finished before, reused")
+        if single:
+            io.write_files(out, {"params.json": (ddir / "params.json").read_text()})
+        return io.read_json(ddir / "results.json")
     t0 = time.perf_counter()
     models = _noise_models(exp, exp_dir, bj_dir, ddir)
     result, preds = identify_driver(
@@ -281,10 +301,12 @@ def _identify_one(driver: str, exp: Experiment, exp_dir, bj_dir, args, start, op
     result["vaf"] = _vaf_table(exp, preds["single"], preds["separate"], models)
     result["separate"] = {n: {"params": r["params"], **r["record"]}
                           for n, r in result["separate"].items()}
+    result["box_jenkins"] = {n: m.to_dict() for n, m in models.items()}
     if fixed_W is not None:
         result["W_fixed"] = fixed_W
     files = {"params.json": io.json_text(result["params"]),
              "results.json": io.json_text(result)}
+    io.write_npz(ddir / PREDICTIONS_FILE, _prediction_arrays(exp, preds))
     io.write_files(ddir, files)
     if single:
         io.write_files(out, {"params.json": files["params.json"]})
@@ -340,23 +362,73 @@ def cmd_identify(args) -> None:
                       options, fixed_W=W)
 
 
+# The demo's sizes: --quick identifies one driver on a coarser grid with a smaller
+# search (README: how long each form takes); the full form is the benchmark's setting.
+DEMO_QUICK = {"drivers": (2,), "Ts": 0.02, "population": 8, "generations": 12,
+              "max_iter": 10}
+DEMO_FULL = {"drivers": (1, 2, 3, 4, 5), "Ts": TS_DEFAULT, "population": 16,
+             "generations": 40, "max_iter": 30}
+
+
+def _stage_done(path: Path, resume: bool, what: str) -> bool:
+    if path.exists() and resume:
+        _log(f"{what}: finished before, reused")
+        return True
+    return False
+
+
 def cmd_demo(args) -> None:
-    """The built-in study on synthetic data: generate the 14 trials with Table 5, predict
-    them with the same parameters, and fit the Box-Jenkins bound of each."""
+    """The built-in study on synthetic data: generate each synthetic driver's 14 trials
+    (its own seed), identify each driver (Box-Jenkins, the four steps, separate sets)
+    and, with several drivers, their averaged data; print Table 4 and the parameters
+    against the truth; draw the figures and write the report."""
+    from jaxdriver.report import load_results, mean_vaf, parameter_rows, write_report
+
+    sizes = DEMO_QUICK if args.quick else DEMO_FULL
+    pick = lambda k: sizes[k] if getattr(args, k) is None else getattr(args, k)
     out = Path(args.out)
-    exp_dir, sim_dir, bj_dir = out / "experiment", out / "simulation", out / "boxjenkins"
-    cmd_generate(argparse.Namespace(out_dir=exp_dir, params=None, trials=args.trials,
-                                    seed=args.seed, duration=120.0, Ts=TS_DEFAULT, noise=True))
-    params_file = out / "table5.json"
-    io.write_files(out, {"table5.json": io.json_text(TABLE5)})
-    cmd_simulate(argparse.Namespace(exp_dir=exp_dir, params=params_file, out=sim_dir, Ts=None))
-    cmd_bj(argparse.Namespace(exp_dir=exp_dir, out=bj_dir))
-    sim = json.loads((sim_dir / "summary.json").read_text())["trials"]
-    bj = json.loads((bj_dir / "summary.json").read_text())["trials"]
-    print("\nvalidation window (90-115 s): model with Table 5 vs the Box-Jenkins bound")
-    for name in bj:
-        print(f"{name:>4}  model {sim[name]['vaf_val']:6.2f} %   "
-              f"bound {bj[name]['vaf_val']:6.2f} %")
+    data, results = out / "data", out / "results"
+    if out.exists() and any(out.iterdir()) and not args.resume:
+        raise io.InputError(f"{out}: an earlier demo is there; pass --resume to reuse its "
+                            "finished stages or choose another --out")
+    t0 = time.perf_counter()
+    names = [f"driver{k}" for k in sizes["drivers"]]
+    for k, name in zip(sizes["drivers"], names):
+        truth = results / "truth" / f"{name}.json"
+        if not _stage_done(data / name / "experiment.json", args.resume, f"{name} data"):
+            cmd_generate(argparse.Namespace(
+                out_dir=data / name, params=None, driver=k, trials=args.trials,
+                seed=args.seed + k, duration=args.duration, Ts=pick("Ts"), noise=True))
+        io.write_files(truth.parent, {truth.name: io.json_text(SYNTHETIC_DRIVERS[k - 1])})
+    cmd_identify(argparse.Namespace(
+        exp_dirs=[data / n for n in names], out=results, seed=args.seed,
+        population=pick("population"), generations=pick("generations"),
+        max_iter=pick("max_iter"), bj=None, start=None, refine_only=False, resume=True))
+    report = write_report(results)
+    drivers = load_results(results)
+    print("\nVAF (%) of all trials, identification / validation window (Table 4)")
+    print(f"{'':>9}  {'Box-Jenkins':>15}  {'separate':>15}  {'single':>15}")
+    for d in drivers:
+        m = mean_vaf(d)
+        cells = "  ".join(f"{m.get(k + '_id', np.nan):7.2f}/{m.get(k + '_val', np.nan):7.2f}"
+                          for k in ("box_jenkins", "separate", "single"))
+        print(f"{d.name:>9}  {cells}")
+    print("\nidentified parameters (single set): identified / true, and paper Table 5")
+    table5 = dict(parameter_rows(TABLE5))
+    for d in drivers:
+        truth = {} if d.truth is None else dict(parameter_rows(d.truth))
+        print(f"{d.name}:")
+        for label, v in parameter_rows(d.results["params"]):
+            print(f"  {label:>14}  {v:9.4g} / {truth.get(label, np.nan):9.4g}"
+                  f"   Table 5 {table5[label]:9.4g}")
+    _log(f"demo finished in {time.perf_counter() - t0:.0f} s; report: {report / 'report.html'}")
+
+
+def cmd_report(args) -> None:
+    from jaxdriver.report import write_report
+
+    out = write_report(args.results_dir, args.out)
+    _log(f"wrote {out / 'report.html'}, {out / 'report.md'} and the figures")
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -428,12 +500,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue an interrupted run from OUT's checkpoints")
     i.set_defaults(func=cmd_identify)
 
-    d = add("demo", help="run the built-in study on synthetic data")
+    d = add("demo", help="the built-in study: synthetic drivers identified, figures, report")
     d.add_argument("--out", type=Path, default=Path("jaxdriver-demo"),
                    help="output directory")
-    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic experiment")
+    d.add_argument("--quick", action="store_true",
+                   help=f"one synthetic driver (driver 2) at Ts={DEMO_QUICK['Ts']:g} s with a "
+                        f"smaller search (population {DEMO_QUICK['population']}, "
+                        f"{DEMO_QUICK['generations']} generations) instead of all five and "
+                        "their averaged data")
+    d.add_argument("--resume", action="store_true",
+                   help="continue an interrupted demo in --out, reusing its finished stages")
+    d.add_argument("--seed", type=int, default=0,
+                   help="base seed: driver k's experiment uses seed + k")
     d.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
+    d.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
+    d.add_argument("--Ts", type=_positive,
+                   help=f"sample time, s (default: {DEMO_QUICK['Ts']:g} with --quick, else "
+                        f"{DEMO_FULL['Ts']:g})")
+    for opt, what in (("population", "CMA-ES population per step"),
+                      ("generations", "CMA-ES generations per step"),
+                      ("max-iter", "Levenberg-Marquardt iterations per step at most")):
+        key = opt.replace("-", "_")
+        d.add_argument(f"--{opt}", type=_at_least(4 if key == "population" else 1),
+                       help=f"{what} (default: {DEMO_QUICK[key]} with --quick, else "
+                            f"{DEMO_FULL[key]})")
     d.set_defaults(func=cmd_demo)
+
+    r = add("report", help="figures and report (HTML, Markdown) from identification results")
+    r.add_argument("results_dir", type=Path, metavar="RESULTS_DIR",
+                   help="an 'identify' output (or a demo's results folder)")
+    r.add_argument("--out", type=Path, help="where to write (default: RESULTS_DIR/report)")
+    r.set_defaults(func=cmd_report)
     return ap
 
 

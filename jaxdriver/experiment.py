@@ -134,6 +134,12 @@ class DriverParams(NamedTuple):
         return cls(**{k: jnp.asarray(values[k], dtype=jnp.float64) for k in PARAM_NAMES})
 
 
+# Units of the parameters (Table 5; the noise amplitudes per sample at T_REF).
+PARAM_UNITS: dict[str, str] = {
+    "q_delta": "rad^-2", "V_a": "m/s^2", "V_w": "rad/s", "V_p": "m", "W": "rad",
+    "tau_vi": "s", "tau_ve": "s", "T_t": "s", "T_p": "s", "w_nm": "rad/s", "z_nm": "-",
+}
+
 # Physical ranges: values outside are rejected at the edges (loaders, CLI).
 PHYSICAL_RANGE: dict[str, tuple[float, float]] = {
     "q_delta": (1e-8, 1e6),

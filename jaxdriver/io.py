@@ -238,6 +238,21 @@ def write_files(directory, files: dict[str, str]) -> None:
         _fail(directory, f"cannot write ({e.strerror})")
 
 
+def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
+    """Write arrays to the ``.npz`` file ``path`` atomically (its folder created)."""
+    path, tmp = Path(path), None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        _fail(path, f"cannot write ({e.strerror})")
+
+
 def experiment_files(experiment: Experiment) -> dict[str, str]:
     """The files of an experiment directory, as text."""
     meta = {"Ts": experiment.Ts, "trials": {}}

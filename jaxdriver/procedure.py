@@ -100,11 +100,12 @@ def _params(table: dict, vehicles) -> dict[str, DriverParams]:
 _noise_rms = jax.jit(noise_rms, static_argnums=(2, 3))
 
 
-def noise_ratio(params, experiment: Experiment, deltas: dict, window=ID_WINDOW) -> float:
-    """Mean over trials of measured ``RMS(d_exp - d_sim)`` (over ``window``) divided
-    by the modelled ``noise_rms`` (§4.2)."""
+def noise_levels(params, experiment: Experiment, deltas: dict, window=ID_WINDOW) -> dict:
+    """Per trial, over ``window``: the measured noise ``RMS(d_exp - d_sim)``, the modelled
+    ``noise_rms`` (MODEL.md §9), their ratio, and ``RMS(d_exp)`` (paper §5.4, Fig. 9).
+    ``params``: vehicle name -> `DriverParams`; ``deltas``: trial name -> ``d_sim``."""
     prepared = prepare(experiment)
-    ratios = []
+    out = {}
     for g in prepared.groups:
         for i, name in enumerate(g.names):
             cond = jax.tree.map(lambda x, i=i: x[i], g.cond)
@@ -112,9 +113,19 @@ def noise_ratio(params, experiment: Experiment, deltas: dict, window=ID_WINDOW) 
             if not bool(ok) or float(model) <= 0:
                 raise ValueError(f"trial {name}: the modelled noise has no stationary RMS")
             mask = window_mask(experiment.time(name), window)
-            e = experiment.trials[name].delta[mask] - np.asarray(deltas[name])[mask]
-            ratios.append(float(np.sqrt(np.mean(e**2))) / float(model))
-    return float(np.mean(ratios))
+            d = experiment.trials[name].delta[mask]
+            measured = float(np.sqrt(np.mean((d - np.asarray(deltas[name])[mask]) ** 2)))
+            out[name] = {"measured_rms": measured, "modelled_rms": float(model),
+                         "ratio": measured / float(model),
+                         "delta_rms": float(np.sqrt(np.mean(d**2)))}
+    return out
+
+
+def noise_ratio(params, experiment: Experiment, deltas: dict, window=ID_WINDOW) -> float:
+    """Mean over trials of measured ``RMS(d_exp - d_sim)`` (over ``window``) divided
+    by the modelled ``noise_rms`` (§4.2): the factor step 1 scales ``W`` by."""
+    levels = noise_levels(params, experiment, deltas, window)
+    return float(np.mean([v["ratio"] for v in levels.values()]))
 
 
 def _subset(experiment: Experiment, names) -> Experiment:
@@ -207,7 +218,8 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
 
     Returns ``(result, predictions)``: ``result`` a JSON-able dict with ``params``
     (the single set, parameter-file form), ``steps`` (per step its record, see
-    ``run_step``), ``noise_ratio``, ``separate`` (per trial its record and set) and
+    ``run_step``), ``noise_ratio``, ``noise`` (per trial `noise_levels` of the single
+    set, when a step fits every trial), ``separate`` (per trial its record and set) and
     ``seconds``; ``predictions`` the ``delta_sim`` of each trial by the single set
     (``"single"``, from the last step that fits every trial, else None) and by its
     separate set (``"separate"``).
@@ -263,6 +275,8 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
         log(f"step {step.name}: cost {record['cost']:.4g} ({record['seconds']:.0f} s)")
     single = _table(params)
     out["params"] = single
+    if predictions["single"] is not None:
+        out["noise"] = noise_levels(params, experiment, predictions["single"], options.window)
     out["separate"] = {}
     if separate:
         sep_options = dataclasses.replace(options, refine_only=True)

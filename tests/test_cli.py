@@ -1,5 +1,6 @@
-"""The command line: a small generate + simulate round trip, and every bad-input case
-giving one line naming the file, exit status 2 and nothing written."""
+"""The command line: a small generate + simulate round trip, Box-Jenkins, the
+identification, the demo and its report, and every bad-input case giving one line
+naming the file, exit status 2 and nothing written."""
 
 import contextlib
 import io
@@ -163,25 +164,15 @@ def test_exit_status_from_the_console_script(tmp_path):
 
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
-    """The study on A9 (slow vehicle with preview; Table 5's target shift T_t = 0.55 s
-    makes the driver steer well ahead of the target): generate, simulate, bj."""
-    out = tmp_path_factory.mktemp("demo") / "demo"
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        assert main(["demo", "--out", str(out), "--trials", "A9"]) == 0
-    (out / "printed.txt").write_text(printed.getvalue())
+    """A9 (slow vehicle with preview; Table 5's target shift T_t = 0.55 s makes the
+    driver steer well ahead of the target): generated with and without driver noise
+    (same forcing), and its Box-Jenkins fit."""
+    out = tmp_path_factory.mktemp("bj")
+    for sub, noise in (("experiment", "--noise"), ("clean", "--no-noise")):
+        assert main(["generate", str(out / sub), "--trials", "A9", noise]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["bj", str(out / "experiment"), "--out", str(out / "boxjenkins")]) == 0
     return out
-
-
-def test_demo_runs_the_study(demo_dir):
-    printed = (demo_dir / "printed.txt").read_text()
-    assert "Box-Jenkins bound" in printed and "A9  model" in printed
-    for sub in ("experiment", "simulation", "boxjenkins"):
-        assert (demo_dir / sub / "A9.csv" if sub != "boxjenkins"
-                else demo_dir / sub / "A9.json").exists()
-    bj = json.loads((demo_dir / "boxjenkins" / "summary.json").read_text())["trials"]
-    sim = json.loads((demo_dir / "simulation" / "summary.json").read_text())["trials"]
-    assert set(bj) == set(sim) == {"A9"}
 
 
 def test_bj_writes_models_and_a_summary(demo_dir, params_file, tmp_path, capsys):
@@ -199,8 +190,7 @@ def test_bj_writes_models_and_a_summary(demo_dir, params_file, tmp_path, capsys)
     # rounding level (5e-14) once moved the search from a 1.37 s to a 0.85 s lead, at a
     # 0.07 % higher loss, and the validation VAF from 36 to 28 (true model: 41).
     data = np.genfromtxt(experiment / "A9.csv", delimiter=",", names=True)
-    sim = np.genfromtxt(demo_dir / "simulation" / "A9.csv", delimiter=",",
-                        names=True)["delta_sim"]
+    sim = np.genfromtxt(demo_dir / "clean" / "A9.csv", delimiter=",", names=True)["delta"]
     for key, window, slack in (("vaf_id", ID_WINDOW, 1.0), ("vaf_val", VAL_WINDOW, 15.0)):
         mask = window_mask(data["t"], window)
         assert entry[key] > vaf(data["delta"][mask], sim[mask]) - slack, key
@@ -342,3 +332,122 @@ def test_identify_several_drivers_and_their_averaged_data(driver_experiment, tmp
     assert main(["identify", str(driver_experiment), str(third), "--out",
                  str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------------------
+# The demo and the report: the quick demo's code path on two short trials.
+
+DEMO_REDUCED = ["--quick", "--trials", "A3,A10", "--duration", "92", "--Ts", "0.05",
+                "--population", "4", "--generations", "2", "--max-iter", "3"]
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["demo", "--out", str(out), *DEMO_REDUCED]) == 0
+    (out / "printed.txt").write_text(printed.getvalue())
+    return out
+
+
+def test_demo_identifies_and_reports(quick_demo):
+    printed = (quick_demo / "printed.txt").read_text()
+    assert "VAF (%) of all trials" in printed and "  driver2  " in printed
+    assert "q_delta (fast)" in printed and "Table 5" in printed
+    results = quick_demo / "results"
+    assert load_params(results / "truth" / "driver2.json") == SYNTHETIC_DRIVERS[1]
+    assert (quick_demo / "data" / "driver2" / "A10.csv").exists()
+    res = json.loads((results / "driver2" / "results.json").read_text())
+    assert set(res["steps"]) == {"1", "2", "4"} and set(res["noise"]) == {"A3", "A10"}
+    assert set(res["box_jenkins"]) == {"A3", "A10"}
+    report = results / "report"
+    for name in ("vaf", "parameters", "noise", "steering", "frequency", "correlation"):
+        for ext in ("png", "pdf"):
+            assert (report / f"{name}.{ext}").stat().st_size > 5000, (name, ext)
+    md = (report / "report.md").read_text()
+    assert "## Variance accounted for (Table 4)" in md and "![" in md and "driver2" in md
+    html_text = (report / "report.html").read_text()
+    assert html_text.count("<img src=\"data:image/png;base64,") == 6
+
+
+def test_report_figures_draw_what_they_say(quick_demo):
+    from jaxdriver.report import draw_figures, load_results, mean_vaf
+
+    drivers = load_results(quick_demo / "results")
+    assert [d.name for d in drivers] == ["driver2"]
+    figs = draw_figures(drivers)
+    ax_id, ax_val = figs["vaf"].axes
+    assert len(ax_id.patches) == 2 * 3 and ax_id.get_ylabel() == "VAF (%)"
+    heights = sorted(p.get_height() for p in ax_id.patches)
+    assert heights[0] > 10  # bars at the trials' VAFs, not empty
+    assert any("before this window" in t.get_text() for t in ax_val.texts)  # 92 s records
+    visible = [ax for ax in figs["parameters"].axes if ax.get_visible()]
+    assert len(visible) == 12  # Table 5's parameters, T_t (fast) held at 0 left out
+    for ax in visible:
+        assert ax.get_ylabel() and len(ax.lines) >= 3  # identified, truth, Table 5
+    a, b = figs["noise"].axes
+    assert a.get_ylabel() == "measured / modelled RMS noise" and len(a.lines) >= 2
+    assert b.get_xlabel() == "RMS steering angle δ (rad)"
+    (ax,) = figs["steering"].axes
+    assert ax.get_xlabel() == "time (s)" and len(ax.lines) == 3  # measured, two sets
+    freq = figs["frequency"].axes
+    assert len(freq) == 4 and all(len(ax.lines) == 2 for ax in freq)  # A3, A10: |H|, phase
+    assert freq[2].get_xlabel() == "frequency (rad/s)"
+    corr = figs["correlation"].axes[0].images[0].get_array()
+    assert corr.shape == (9, 9) and np.allclose(np.diag(corr), 1.0)
+    # The Table 4 row is the VAF of all trials together: between the trials' VAFs.
+    m = mean_vaf(drivers[0])
+    per_trial = [json.loads((quick_demo / "results" / "driver2" / "results.json").read_text())
+                 ["vaf"][n]["single"]["vaf_id"] for n in ("A3", "A10")]
+    assert min(per_trial) - 1e-9 <= m["single_id"] <= max(per_trial) + 1e-9
+
+
+def _without_seconds(obj):
+    if isinstance(obj, dict):
+        return {k: _without_seconds(v) for k, v in obj.items() if k != "seconds"}
+    return obj
+
+
+def test_demo_resumes_a_killed_run_with_the_same_numbers(quick_demo, tmp_path, capsys):
+    out = tmp_path / "demo"
+    shutil.copytree(quick_demo, out)
+    capsys.readouterr()
+    assert main(["demo", "--out", str(out), *DEMO_REDUCED]) == 2  # no --resume
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pass --resume" in err[0], err
+    before = json.loads((out / "results" / "driver2" / "results.json").read_text())
+    # Killed during the last separate set: its checkpoint, the results and the report
+    # were not written yet.
+    ddir = out / "results" / "driver2"
+    for path in (ddir / "results.json", ddir / "predictions.npz",
+                 ddir / "checkpoint" / "separate_A10.json"):
+        path.unlink()
+    shutil.rmtree(out / "results" / "report")
+    assert main(["demo", "--out", str(out), *DEMO_REDUCED, "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "driver2 data: finished before, reused" in err
+    assert "step 1: finished before, reused" in err and "step A10: refinement" in err
+    assert "step A3: refinement" not in err  # its separate set was finished
+    after = json.loads((ddir / "results.json").read_text())
+    for key in ("params", "separate", "vaf", "noise", "noise_ratio", "steps"):
+        assert _without_seconds(after[key]) == _without_seconds(before[key]), key
+    assert (out / "results" / "report" / "report.html").exists()
+
+
+def test_report_command_and_its_bad_input(quick_demo, tmp_path, capsys):
+    assert main(["report", str(quick_demo / "results"), "--out", str(tmp_path / "r")]) == 0
+    assert (tmp_path / "r" / "vaf.png").exists() and (tmp_path / "r" / "report.md").exists()
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "none")]) == 2
+    assert capsys.readouterr().err.strip() == f"jaxdriver: error: {tmp_path / 'none'}: not a folder"
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    assert "no <driver>/results.json" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    shutil.copytree(quick_demo / "results" / "driver2", bad / "driver2")
+    (bad / "driver2" / "predictions.npz").write_text("not a zip")
+    assert main(["report", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "predictions.npz: not a predictions file" in err[0], err
+    assert not (bad / "report").exists()
