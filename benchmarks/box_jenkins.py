@@ -11,6 +11,10 @@ A9, A14 also leads of f_t down to -150 samples).
     python benchmarks/box_jenkins.py           # one 3-input fit + the 14-trial set
     python benchmarks/box_jenkins.py --quick   # one 3-input fit + 3 trials
 
+Then the driver-model table (issue 36): on the built-in 14-trial experiment of the
+driver model (Table 5, driver noise) for seeds 0, 1, 2, the bound against the
+noise-free true model, both windows, every trial.
+
 Writes benchmarks/results/box_jenkins.json.
 """
 
@@ -124,9 +128,44 @@ def time_trial(t, delta, forcing, preview=False):
     return time.perf_counter() - t0, summary
 
 
+def driver_table(seeds) -> list[dict]:
+    """Issue 36's table: on the built-in 14-trial experiment (Table 5, driver noise) of
+    each seed, per trial the VAF of the noise-free true model and of the bound (the
+    simulated `fit_trial` model) on both windows, and the largest root modulus of the
+    bound's F_i, C, D."""
+    from jaxdriver.experiment import TABLE5
+    from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
+    from jaxdriver.simulate import generate_experiment
+
+    rows = []
+    for seed in seeds:
+        noisy = generate_experiment(TABLE5, seed=seed)
+        clean = generate_experiment(TABLE5, seed=seed, noise=False)
+        for name, trial in noisy.trials.items():
+            t = noisy.time(name)
+            forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
+            model, summary = fit_trial(t, trial.delta, forcing,
+                                       nk_range=trial_delay_ranges(noisy.Ts,
+                                                                   trial.spec.uses_preview))
+            row = {"seed": seed, "trial": name, "nk": summary["nk"],
+                   "bound_vaf_id": summary["vaf_id"], "bound_vaf_val": summary["vaf_val"]}
+            for key, window in (("id", ID_WINDOW), ("val", VAL_WINDOW)):
+                mask = window_mask(t, window)
+                row[f"true_vaf_{key}"] = vaf(trial.delta[mask], clean.trials[name].delta[mask])
+            row["max_root"] = max(float(np.max(np.abs(np.roots(p)))) if len(p) > 1 else 0.0
+                                  for p in (*model.F, model.C, model.D))
+            rows.append(row)
+            print(f"seed {seed} {name:>4}  true {row['true_vaf_id']:6.2f} / "
+                  f"{row['true_vaf_val']:6.2f}   bound {row['bound_vaf_id']:6.2f} / "
+                  f"{row['bound_vaf_val']:6.2f}   max |root| {row['max_root']:.4f}", flush=True)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 trials instead of 14")
+    parser.add_argument("--driver-seeds", default="0,1,2",
+                        help="seeds of the driver-model table (empty: skip it)")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(20200401)
 
@@ -156,6 +195,18 @@ def main(argv=None):
         )
     print(f"{len(rows)} trials: {total_s:.2f} s")
 
+    seeds = [int(x) for x in args.driver_seeds.split(",") if x]
+    t_drivers = time.perf_counter()
+    table = driver_table(seeds)
+    drivers_s = time.perf_counter() - t_drivers
+    if table:
+        gaps = [r["bound_vaf_val"] - r["true_vaf_val"] for r in table]
+        below = sum(r["bound_vaf_id"] < r["true_vaf_id"] for r in table)
+        print(f"driver model, {len(seeds)} seed(s): bound minus true model on validation: "
+              f"median {np.median(gaps):.2f}, worst {min(gaps):.2f} points; "
+              f"{sum(g < -5 for g in gaps)} of {len(gaps)} trials more than 5 points below; "
+              f"identification VAF below the true model's on {below}")
+
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     result = {
         "benchmark": "box_jenkins",
@@ -168,6 +219,7 @@ def main(argv=None):
         "single_fit_summary": single,
         "trials_total_s": total_s,
         "trials": rows,
+        "driver_model": {"seeds": seeds, "seconds": drivers_s, "trials": table},
     }
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

@@ -29,8 +29,10 @@ import numpy as np
 from jaxdriver import io
 from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5, TS_DEFAULT, Experiment
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
+from jaxdriver.plant import FAST, LEAN
 
 EXIT_INPUT = 2
+STRATEGIES = {"fast": FAST, "lean": LEAN}
 CACHE_ENV = "JAXDRIVER_CACHE_DIR"
 
 
@@ -341,7 +343,8 @@ def cmd_identify(args) -> None:
     averaged = _averaged(exps) if len(exps) > 1 else None
     start = TABLE5 if args.start is None else io.load_params(args.start)
     options = Options(population=args.population, generations=args.generations,
-                      max_iter=args.max_iter, refine_only=args.refine_only)
+                      max_iter=args.max_iter, refine_only=args.refine_only,
+                      strategy=STRATEGIES[args.strategy])
     out = Path(args.out)
     names = list(exps) + (["averaged"] if averaged is not None else [])
     for driver in names:
@@ -365,9 +368,9 @@ def cmd_identify(args) -> None:
 # The demo's sizes: --quick identifies one driver on a coarser grid with a smaller
 # search (README: how long each form takes); the full form is the benchmark's setting.
 DEMO_QUICK = {"drivers": (2,), "Ts": 0.02, "population": 8, "generations": 12,
-              "max_iter": 10}
+              "max_iter": 10, "strategy": "lean"}
 DEMO_FULL = {"drivers": (1, 2, 3, 4, 5), "Ts": TS_DEFAULT, "population": 16,
-             "generations": 40, "max_iter": 30}
+             "generations": 40, "max_iter": 30, "strategy": "fast"}
 
 
 def _stage_done(path: Path, resume: bool, what: str) -> bool:
@@ -403,7 +406,8 @@ def cmd_demo(args) -> None:
     cmd_identify(argparse.Namespace(
         exp_dirs=[data / n for n in names], out=results, seed=args.seed,
         population=pick("population"), generations=pick("generations"),
-        max_iter=pick("max_iter"), bj=None, start=None, refine_only=False, resume=True))
+        max_iter=pick("max_iter"), bj=None, start=None, refine_only=False, resume=True,
+        strategy=sizes["strategy"]))
     report = write_report(results)
     drivers = load_results(results)
     print("\nVAF (%) of all trials, identification / validation window (Table 4)")
@@ -498,6 +502,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the evolution strategy: refine the start by gradients alone")
     i.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from OUT's checkpoints")
+    i.add_argument("--strategy", choices=sorted(STRATEGIES), default="fast",
+                   help="the estimator's program: 'lean' compiles in about half the time, "
+                        "its refinement iterations run up to ~1.7x longer")
     i.set_defaults(func=cmd_identify)
 
     d = add("demo", help="the built-in study: synthetic drivers identified, figures, report")
@@ -506,8 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quick", action="store_true",
                    help=f"one synthetic driver (driver 2) at Ts={DEMO_QUICK['Ts']:g} s with a "
                         f"smaller search (population {DEMO_QUICK['population']}, "
-                        f"{DEMO_QUICK['generations']} generations) instead of all five and "
-                        "their averaged data")
+                        f"{DEMO_QUICK['generations']} generations, the lean program) instead "
+                        "of all five and their averaged data")
     d.add_argument("--resume", action="store_true",
                    help="continue an interrupted demo in --out, reusing its finished stages")
     d.add_argument("--seed", type=int, default=0,

@@ -30,6 +30,7 @@ import numpy as np
 from jaxdriver import identify
 from jaxdriver.experiment import NO_PREVIEW_T_P, PARAM_NAMES, DriverParams, Experiment
 from jaxdriver.metrics import ID_WINDOW, window_mask
+from jaxdriver.plant import FAST, Strategy
 from jaxdriver.simulate import noise_rms, prepare
 
 NO_PREVIEW_TRIALS = ("A1", "A3", "A4", "A5", "A6", "A8", "A10", "A11", "A12", "A13")
@@ -69,8 +70,10 @@ class Options:
     """Sizes of the procedure: CMA-ES ``population`` and ``generations`` per step,
     its step size ``sigma`` (in the unit box: 0.3 from the box's centre in the first
     step, ``later_sigma`` around the previous step's values afterwards), the
-    refinement's ``max_iter``, and ``refine_only`` (skip every search: a start is
-    refined step by step, the everyday case of a known driver)."""
+    refinement's ``max_iter``, ``refine_only`` (skip every search: a start is
+    refined step by step, the everyday case of a known driver), the cost ``window``
+    (s) and the estimator's ``strategy`` (`plant.FAST`; `plant.LEAN` compiles in about
+    half the time, and its Levenberg-Marquardt iterations run up to ~1.7x longer)."""
 
     population: int = 16
     generations: int = 40
@@ -79,6 +82,7 @@ class Options:
     max_iter: int = 30
     refine_only: bool = False
     window: tuple[float, float] = ID_WINDOW
+    strategy: Strategy = FAST
 
 
 def _table(params: dict[str, DriverParams]) -> dict:
@@ -227,7 +231,8 @@ def identify_driver(experiment: Experiment, noise_models: dict, start: dict, *, 
     t0 = time.perf_counter()
     if steps is None:
         steps = REFINE_STEPS if options.refine_only else PAPER_STEPS
-    objective = identify.make_objective(experiment, noise_models, window=options.window)
+    objective = identify.make_objective(experiment, noise_models, window=options.window,
+                                        strategy=options.strategy)
     ckpt = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir)
     if ckpt is not None:
         ckpt.mkdir(parents=True, exist_ok=True)

@@ -69,6 +69,12 @@ class DriverResults:
         return list(self.results["vaf"])
 
 
+def _trial_order(name: str):
+    """A1, A2, ..., A10: by the number after the letter; other names after, by name."""
+    number = name[1:]
+    return (not number.isdigit(), int(number) if number.isdigit() else 0, name)
+
+
 def _driver_order(name: str):
     return (name == "averaged", len(name), name)
 
@@ -290,7 +296,7 @@ def noise_figure(drivers) -> Figure:
         noise = dr.results.get("noise")
         if not noise:
             continue
-        trials = list(noise)
+        trials = sorted(noise, key=_trial_order)
         ratio = [noise[n]["ratio"] for n in trials]
         marker = "s" if dr.name == "averaged" else "o"
         ax_a.plot(np.arange(len(trials)) + 0.08 * (k - len(drivers) / 2), ratio, marker,
@@ -361,21 +367,27 @@ def frequency_figure(driver: DriverResults) -> Figure | None:
     if not trials:
         return None
     omega = np.logspace(np.log10(0.3), 1.0, 120)
-    fig = Figure(figsize=(4 * len(trials), 5.4), layout="constrained")
-    axes = fig.subplots(2, len(trials), squeeze=False)
+    cols = min(3, len(trials))
+    rows = -(-len(trials) // cols)
+    fig = Figure(figsize=(4.2 * cols, 4.6 * rows + 0.5), layout="constrained")
+    axes = fig.subplots(2 * rows, cols, squeeze=False)
     for j, name in enumerate(trials):
+        mag, phase = axes[2 * (j // cols), j % cols], axes[2 * (j // cols) + 1, j % cols]
         model, bj = frequency_responses(driver, name, omega)
         for H, m in ((bj, "box_jenkins"), (model, "single")):
-            axes[0, j].loglog(omega, np.abs(H), color=COLOURS[m],
-                              label="Box-Jenkins" if m == "box_jenkins" else "identified model")
-            axes[1, j].semilogx(omega, np.degrees(np.unwrap(np.angle(H))), color=COLOURS[m])
+            mag.loglog(omega, np.abs(H), color=COLOURS[m],
+                       label="Box-Jenkins" if m == "box_jenkins" else "identified model")
+            phase.semilogx(omega, np.degrees(np.unwrap(np.angle(H))), color=COLOURS[m])
         f = SINGLE_INPUT[name]
-        axes[0, j].set_title(f"trial {name}: {f} to δ", fontsize=10)
-        axes[0, j].set_ylabel(f"|δ/{f}| (rad/{FORCING_UNITS[f]})")
-        axes[1, j].set_ylabel("phase (deg)")
-        axes[1, j].set_xlabel("frequency (rad/s)")
-        for ax in axes[:, j]:
+        mag.set_title(f"trial {name}: {f} to δ", fontsize=10)
+        mag.set_ylabel(f"|δ/{f}| (rad/{FORCING_UNITS[f]})")
+        phase.set_ylabel("phase (deg)")
+        phase.set_xlabel("frequency (rad/s)")
+        for ax in (mag, phase):
             ax.grid(alpha=0.3, which="both")
+    for j in range(len(trials), rows * cols):
+        for ax in axes[2 * (j // cols): 2 * (j // cols) + 2, j % cols]:
+            ax.set_visible(False)
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"Closed-loop frequency responses, {driver.name}")
     return fig
