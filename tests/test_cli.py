@@ -232,6 +232,10 @@ def test_command_keeps_compiled_programs_on_disk(tmp_path):
     assert any(f.name.startswith("jit_") for f in cache.iterdir())
 
 
+# The identification tests run the lean program, as the quick demo does: one compile
+# serves them all (test_identify.py covers the fast one).
+
+
 @pytest.fixture(scope="module")
 def driver_experiment(tmp_path_factory):
     """Synthetic driver 2 on the two f_v-only trials (one trial kind, one compiled
@@ -245,7 +249,7 @@ def driver_experiment(tmp_path_factory):
 def test_identify_writes_parameters_results_and_resumes(driver_experiment, tmp_path, capsys):
     out = tmp_path / "id"
     cmd = ["identify", str(driver_experiment), "--out", str(out), "--population", "4",
-           "--generations", "2", "--max-iter", "3"]
+           "--generations", "2", "--max-iter", "3", "--strategy", "lean"]
     assert main(cmd) == 0
     printed = capsys.readouterr()
     assert "driver2   A3  VAF" in printed.out
@@ -289,7 +293,8 @@ def test_reidentify_from_a_start_by_gradients_alone(driver_experiment, tmp_path,
     (tmp_path / "start.json").write_text(json.dumps({**start, "W": truth["W"]}))
     out = tmp_path / "re"
     assert main(["identify", str(driver_experiment), "--out", str(out), "--start",
-                 str(tmp_path / "start.json"), "--refine-only", "--max-iter", "4"]) == 0
+                 str(tmp_path / "start.json"), "--refine-only", "--max-iter", "4",
+                 "--strategy", "lean"]) == 0
     results = json.loads((out / "driver2" / "results.json").read_text())
     assert set(results["steps"]) == {"all"} and results["noise_ratio"] is None
     step = results["steps"]["all"]
@@ -319,7 +324,7 @@ def test_identify_several_drivers_and_their_averaged_data(driver_experiment, tmp
                  "92", "--Ts", "0.05", "--seed", "4"]) == 0
     out = tmp_path / "id"
     assert main(["identify", str(driver_experiment), str(other), "--out", str(out),
-                 "--refine-only", "--max-iter", "2"]) == 0
+                 "--refine-only", "--max-iter", "2", "--strategy", "lean"]) == 0
     W = [load_params(out / d / "params.json")["W"] for d in ("driver2", "driver3")]
     averaged = json.loads((out / "averaged" / "results.json").read_text())
     assert averaged["W_fixed"] == pytest.approx(np.mean(W), rel=1e-12)
