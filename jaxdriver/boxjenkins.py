@@ -74,15 +74,11 @@ _LM_LAMBDA_MAX = 1e8  # a step this short that still does not descend: converged
 # (cost / samples): a cost excess of delta variances leaves the parameters about
 # sqrt(delta) standard errors (jointly) from the optimum, so ~0.03 here.
 _LM_TOL_SIGMA2 = 1e-3
-# Stability with a margin: every root of F_i, C and D stays below this modulus, so no
-# fitted mode is slower than Ts / (1 - r) (10 s at Ts = 0.01 s, beyond the driver's
-# closed-loop modes). Without it fits put roots at |z| = 0.9999: near pole-zero
-# cancellations at z = 1 that a 75 s window cannot resolve. An F_i step beyond it is
-# rejected; C and D are reflected into the unit circle and capped at the margin.
-_MAX_ROOT = 0.999
-# Starting polynomials are capped a hair inside the margin, so the first
-# Levenberg-Marquardt point is admissible.
-_MAX_START_RADIUS = _MAX_ROOT * (1.0 - 1e-9)
+# Strict stability: a root of modulus >= this is rejected (steps) or reflected (starts).
+_STABILITY_RADIUS = 1.0
+# Starting polynomials are kept a hair inside the unit circle so that the first
+# Levenberg-Marquardt point is admissible even when a root sits on the circle.
+_MAX_START_RADIUS = 1.0 - 1e-6
 # Starting values (`_starts`): backfitting rounds of SRIV, then of RIV with a noise model;
 # Levenberg-Marquardt runs from the best few of the RIV iterates.
 _SRIV_ROUNDS = 4
@@ -410,7 +406,7 @@ def _max_root(poly: np.ndarray) -> float:
 
 
 def _is_stable(poly: np.ndarray) -> bool:
-    return _max_root(poly) < _MAX_ROOT
+    return _max_root(poly) < _STABILITY_RADIUS
 
 
 def _reflect(poly: np.ndarray, *, max_radius: float = np.inf) -> np.ndarray:
@@ -528,19 +524,19 @@ class _Problem:
         return all(_is_stable(p) for p in (*F, C, D))
 
     def project(self, theta):
-        """The admissible point nearest ``theta``, or None if a root of an ``F_i`` has
-        modulus ``>= _MAX_ROOT``.
+        """The admissible point equivalent to ``theta``, or None if an ``F_i`` is unstable.
 
         A root of ``C`` or ``D`` outside the unit circle is reflected to ``1/conj(r)``:
         that changes ``C/D`` by an all-pass factor only, so the noise spectrum keeps its
-        shape (MATLAB reflects ``C`` the same way); a root between the margin and the
-        circle is pulled in to the margin. A root of ``F_i`` beyond the margin would
-        change the deterministic response, so such a point is rejected.
+        shape (MATLAB reflects ``C`` the same way). A root of ``F_i`` outside would change
+        the deterministic response, so such a point is rejected.
         """
         B, F, C, D = self.unpack(theta)
         if not all(_is_stable(f) for f in F):
             return None
-        C2, D2 = (_reflect(p, max_radius=_MAX_START_RADIUS) for p in (C, D))
+        C2, D2 = _reflect(C), _reflect(D)
+        if not (_is_stable(C2) and _is_stable(D2)):
+            return None  # a root on the circle itself
         if C2 is C and D2 is D:
             return theta
         return self.pack(B, F, C2, D2)

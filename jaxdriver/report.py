@@ -151,6 +151,11 @@ def _label_value(table: dict, label: str) -> float | None:
     return v
 
 
+def _mean_value(v) -> float:
+    """A parameter-file value: a number, or the mean of its per-vehicle values."""
+    return float(np.mean(list(v.values()))) if isinstance(v, dict) else float(v)
+
+
 def mean_vaf(driver: DriverResults) -> dict[str, float]:
     """Table 4: ``{model}_{id|val}`` VAF (eq. 14) of all trials together, i.e.
     ``100 (1 - sum_trials sum (d - d_sim)^2 / sum_trials sum d^2)`` over each window."""
@@ -301,7 +306,7 @@ def noise_figure(drivers) -> Figure:
         marker = "s" if dr.name == "averaged" else "o"
         ax_a.plot(np.arange(len(trials)) + 0.08 * (k - len(drivers) / 2), ratio, marker,
                   ls="none", label=dr.name)
-        W = float(dr.results["params"]["W"])
+        W = _mean_value(dr.results["params"]["W"])
         rms = [noise[n]["delta_rms"] for n in trials]
         adjusted = [W * r for r in ratio]
         ax_b.plot(rms, adjusted, marker, ls="none", label=dr.name)
@@ -503,7 +508,7 @@ def _sections(drivers, figures: dict[str, str]) -> list:
         blocks.append(("figure", figures["parameters"],
                        "Identified parameters per driver (cf. paper Fig. 8)."))
     noise_rows = [[d.name, _fmt(d.results.get("noise_ratio")),
-                   _fmt(float(d.results["params"]["W"]))] for d in drivers]
+                   _fmt(_mean_value(d.results["params"]["W"]))] for d in drivers]
     blocks += [("h2", "Driver noise (Fig. 9)"),
                ("p", ("Step 1 scales W by the ratio of the measured RMS(d_exp - d_sim) to "
                       "the modelled noise RMS; the figure shows the ratio per trial of the "
