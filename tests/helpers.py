@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import shutil
 
 import dense_reference as ref
 import jax
@@ -83,3 +84,14 @@ def random_params(n, seed):
         lo, hi = SEARCH_BOUNDS[k]
         vals[k] = np.exp(rng.uniform(np.log(lo), np.log(hi), size=n))
     return DriverParams.make(**vals)
+
+
+def copy_experiment(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def edit_csv(path, fn):
+    """Rewrite the CSV at ``path`` as ``fn(lines)``."""
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(fn(lines)) + "\n")
