@@ -155,10 +155,11 @@ def test_exit_status_from_the_console_script(tmp_path):
 def demo_dir(tmp_path_factory):
     """A9 (slow vehicle with preview; Table 5's target shift T_t = 0.55 s makes the
     driver steer well ahead of the target): generated with and without driver noise
-    (same forcing), and its Box-Jenkins fit."""
+    (same forcing) at Ts = 0.02 s (a preview register half as long as at 0.01 s), and
+    its Box-Jenkins fit."""
     out = tmp_path_factory.mktemp("bj")
     for sub, noise in (("experiment", "--noise"), ("clean", "--no-noise")):
-        assert main(["generate", str(out / sub), "--trials", "A9", noise]) == 0
+        assert main(["generate", str(out / sub), "--trials", "A9", "--Ts", "0.02", noise]) == 0
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["bj", str(out / "experiment"), "--out", str(out / "boxjenkins")]) == 0
     return out
