@@ -378,13 +378,6 @@ DEMO_FULL = {"drivers": (1, 2, 3, 4, 5), "Ts": TS_DEFAULT, "population": 16,
              "generations": 40, "max_iter": 30, "strategy": "fast"}
 
 
-def _stage_done(path: Path, resume: bool, what: str) -> bool:
-    if path.exists() and resume:
-        _log(f"{what}: finished before, reused")
-        return True
-    return False
-
-
 def cmd_demo(args) -> None:
     """The built-in study on synthetic data: generate each synthetic driver's 14 trials
     (its own seed), identify each driver (Box-Jenkins, the four steps, separate sets)
@@ -404,7 +397,9 @@ def cmd_demo(args) -> None:
     names = [f"driver{k}" for k in sizes["drivers"]]
     for k, name in zip(sizes["drivers"], names):
         truth = results / "truth" / f"{name}.json"
-        if not _stage_done(data / name / "experiment.json", args.resume, f"{name} data"):
+        if args.resume and (data / name / "experiment.json").exists():
+            _log(f"{name} data: finished before, reused")
+        else:
             cmd_generate(argparse.Namespace(
                 out_dir=data / name, params=None, driver=k, trials=args.trials,
                 seed=args.seed + k, duration=args.duration, Ts=pick("Ts"), noise=True))
