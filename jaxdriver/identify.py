@@ -253,10 +253,13 @@ class SearchSpace:
         return lo, hi, np.log(np.where(self._log(), hi / lo, 2.0))
 
     def values(self, u) -> np.ndarray:
-        """Parameter values ``x`` of search coordinates ``u`` (``(..., p)``)."""
+        """Parameter values ``x`` of search coordinates ``u`` (``(..., p)``); ``u`` in
+        ``[0, 1]`` maps into the box, its ends exactly onto the box's (``lo e^ratio``
+        alone rounds past ``hi``, which the refinement's start check rejects)."""
         lo, hi, ratio = self._ratio()
         u = np.asarray(u, float)
-        return np.where(self._log(), lo * np.exp(u * ratio), lo + (hi - lo) * u)
+        x = np.where(self._log(), lo * np.exp(u * ratio), lo + (hi - lo) * u)
+        return np.where(u >= 1.0, hi, np.where(u <= 0.0, lo, x))
 
     def coordinates(self, x) -> np.ndarray:
         """Inverse of ``values``."""

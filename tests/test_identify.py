@@ -12,7 +12,7 @@ import pytest
 import scipy.signal
 
 from jaxdriver import identify
-from jaxdriver.experiment import TABLE5, TRIALS
+from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS
 from jaxdriver.simulate import (
     generate_experiment,
     parameter_columns,
@@ -180,6 +180,11 @@ def test_search_space():
     u = np.array([0.3, 0.6, 0.2, 0.7])
     fd = (space.values(u + 1e-7) - space.values(u - 1e-7)) / 2e-7
     np.testing.assert_allclose(space.scale(u), fd, rtol=1e-7)
+    # The box's corners map onto it exactly (a search ending on a bound starts the
+    # refinement there).
+    every = identify.SearchSpace.of(PARAM_NAMES, ("slow", "fast"))
+    for end in (0.0, 1.0):
+        every.check_inside(every.values(np.full(every.size, end)))
     with pytest.raises(ValueError, match="w_nm=50 is outside the search box"):
         space.check_inside([0.1, 0.2, -0.3, 50.0])
     with pytest.raises(ValueError, match="unknown parameter"):

@@ -1,0 +1,181 @@
+"""Recovery benchmark (issue 35): the whole procedure over several noise realisations of
+two synthetic drivers, in one process (the programs compile once: every realisation has
+the same shapes).
+
+For each driver and seed: ``generate_experiment`` (14 trials x 120 s, ``Ts = 0.01``,
+driver noise, forcing and noise from the seed), a Box-Jenkins fit of every trial, and
+``identify_driver`` (steps 1-4; the separate sets only for the seeds in
+``--separate-seeds``, they cost ~4x the single set). Per parameter it reports the median
+error against the truth (relative for scales, in seconds for delays and times), the
+spread over the realisations (sample standard deviation) beside the median standard
+error the refinement reports, and the single (and separate) sets' VAF as a fraction of
+the Box-Jenkins bound on both windows.
+
+    python benchmarks/recovery.py [--drivers 2,4] [--seeds 0,1,2,3,4]
+                                  [--separate-seeds 0] [--population 16]
+                                  [--generations 40] [--Ts 0.01] [--duration 120]
+                                  [--trials A1,...] [--work DIR]
+
+Each realisation's result is kept under ``--work`` (default
+``benchmarks/results/recovery_runs/``, not committed) and reused by a rerun, so an
+interrupted benchmark continues. Writes ``benchmarks/results/recovery.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DELAYS = ("tau_vi", "tau_ve", "T_t", "T_p")  # errors in seconds; the rest relative
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def flatten(table: dict) -> dict[str, float]:
+    """A parameter table (per-vehicle values as objects) as ``{label: value}``, labels
+    as ``SearchSpace.labels``; ``T_t (fast)`` is held at 0 and left out."""
+    out = {}
+    for name, value in table.items():
+        if isinstance(value, dict):
+            out.update({f"{name} ({v})": float(x) for v, x in value.items()
+                        if (name, v) != ("T_t", "fast")})
+        else:
+            out[name] = float(value)
+    return out
+
+
+def standard_errors(result: dict) -> dict[str, float]:
+    """Per label the standard error of the last step that freed it."""
+    out = {}
+    for record in result["steps"].values():
+        out.update(record["standard_errors"])
+    return out
+
+
+def vaf_ratios(vaf: dict) -> dict[str, float]:
+    """Mean over trials of each set's VAF over the bound's, per window."""
+    out = {}
+    for label in ("single", "separate"):
+        for window in ("vaf_id", "vaf_val"):
+            r = [e[label][window] / e["box_jenkins"][window] for e in vaf.values()
+                 if label in e and e["box_jenkins"].get(window)]
+            if r:
+                out[f"{label} {window[4:]}"] = float(np.mean(r))
+    return out
+
+
+def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
+                    duration=120.0, trials=None) -> dict:
+    import jax
+
+    from jaxdriver.cli import _fit_bj, _vaf_table
+    from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5
+    from jaxdriver.procedure import identify_driver
+    from jaxdriver.simulate import generate_experiment
+
+    truth = SYNTHETIC_DRIVERS[driver - 1]
+    t0 = time.perf_counter()
+    exp = generate_experiment(truth, trials=trials, seed=seed, duration=duration, Ts=Ts)
+    t_gen = time.perf_counter() - t0
+    models, _, _ = _fit_bj(exp, f"driver{driver} seed {seed}")
+    t_bj = time.perf_counter() - t0 - t_gen
+    result, preds = identify_driver(
+        exp, models, TABLE5, key=jax.random.PRNGKey(seed), options=options,
+        separate=separate, log=lambda msg: print(f"  [{driver}/{seed}] {msg}", flush=True))
+    vaf = _vaf_table(exp, preds["single"], preds["separate"], models)
+    return {"driver": driver, "seed": seed, "truth": flatten(truth),
+            "found": flatten(result["params"]), "standard_errors": standard_errors(result),
+            "noise_ratio": result["noise_ratio"], "vaf": vaf, "vaf_ratio": vaf_ratios(vaf),
+            "seconds": {"generate": t_gen, "box_jenkins": t_bj,
+                        "steps": {k: s["seconds"] for k, s in result["steps"].items()},
+                        "separate": sum(s["record"]["seconds"]
+                                        for s in result["separate"].values())}}
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Per driver and label: truth, median error, spread and median standard error."""
+    out = {}
+    for driver in sorted({r["driver"] for r in runs}):
+        rs = [r for r in runs if r["driver"] == driver]
+        rows = {}
+        for label, true in rs[0]["truth"].items():
+            found = np.array([r["found"][label] for r in rs])
+            se = [r["standard_errors"][label] for r in rs if label in r["standard_errors"]]
+            seconds = label.split(" ")[0] in DELAYS
+            err = found - true if seconds else (found - true) / true
+            rows[label] = {
+                "true": true, "found_median": float(np.median(found)),
+                ("median_error_s" if seconds else "median_relative_error"):
+                    float(np.median(err)),
+                ("median_abs_error_s" if seconds else "median_abs_relative_error"):
+                    float(np.median(np.abs(err))),
+                "spread": float(np.std(found, ddof=1)) if len(rs) > 1 else None,
+                "median_standard_error": float(np.median(se)) if se else None}
+        ratios = {k: float(np.mean([r["vaf_ratio"][k] for r in rs if k in r["vaf_ratio"]]))
+                  for k in {k for r in rs for k in r["vaf_ratio"]}}
+        out[f"driver{driver}"] = {"realisations": len(rs), "parameters": rows,
+                                  "vaf_ratio": ratios,
+                                  "noise_ratio": [r["noise_ratio"] for r in rs]}
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--drivers", type=_ints, default=[2, 4])
+    ap.add_argument("--seeds", type=_ints, default=[0, 1, 2, 3, 4])
+    ap.add_argument("--separate-seeds", type=_ints, default=[0])
+    ap.add_argument("--population", type=int, default=16)
+    ap.add_argument("--generations", type=int, default=40)
+    ap.add_argument("--Ts", type=float, default=0.01)
+    ap.add_argument("--duration", type=float, default=120.0)
+    ap.add_argument("--trials", default=None, help="comma-separated (default all 14)")
+    ap.add_argument("--work", type=Path, default=ROOT / "benchmarks/results/recovery_runs")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/recovery.json")
+    args = ap.parse_args()
+    import jax
+
+    import jaxdriver
+    from jaxdriver.procedure import Options
+
+    jaxdriver.configure_cpu()
+    options = Options(population=args.population, generations=args.generations)
+    trials = None if args.trials is None else args.trials.split(",")
+    args.work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    runs = []
+    for driver in args.drivers:
+        for seed in args.seeds:
+            path = args.work / f"driver{driver}_seed{seed}.json"
+            if path.exists():
+                runs.append(json.loads(path.read_text()))
+                continue
+            print(f"driver {driver}, seed {seed} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            run = one_realisation(driver, seed, seed in args.separate_seeds, options,
+                                  Ts=args.Ts, duration=args.duration, trials=trials)
+            path.write_text(json.dumps(run, indent=1))
+            runs.append(run)
+    result = {"config": {"drivers": args.drivers, "seeds": args.seeds,
+                         "separate_seeds": args.separate_seeds,
+                         "population": args.population, "generations": args.generations,
+                         "Ts": args.Ts, "duration": args.duration, "trials": trials,
+                         "machine": platform.processor() or platform.machine(),
+                         "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")},
+              "summary": summarise(runs), "runs": runs}
+    args.out.write_text(json.dumps(result, indent=1))
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
