@@ -65,13 +65,8 @@ from jaxdriver.experiment import (  # noqa: E402
 )
 from jaxdriver.forcing import generate_forcing  # noqa: E402
 from jaxdriver.metrics import vaf  # noqa: E402
-from jaxdriver.simulate import (  # noqa: E402
-    map_population,
-    params_by_vehicle,
-    predict_experiment,
-    predict_population,
-    prepare,
-)
+from jaxdriver.population import map_population, predict_population  # noqa: E402
+from jaxdriver.simulate import params_by_vehicle, predict_experiment, prepare  # noqa: E402
 
 
 REPEAT = 3  # runs per timing, the best taken: one run varies by 20 % and more here

@@ -13,6 +13,7 @@ from jaxdriver.boxjenkins import (
     fit_trial,
     prewhiten_filter,
 )
+from jaxdriver.closedloop import noise_rms, predict, simulate_noisy
 from jaxdriver.cpu import configure_cpu, usable_cpus
 from jaxdriver.experiment import (
     PARAM_NAMES,
@@ -40,21 +41,16 @@ from jaxdriver.identify import (
 from jaxdriver.io import InputError, load_experiment, load_params
 from jaxdriver.metrics import vaf
 from jaxdriver.plant import FAST, LEAN, Strategy
+from jaxdriver.population import jacobian_population, map_population, predict_population
 from jaxdriver.procedure import PAPER_STEPS, Options, Step, identify_driver
 from jaxdriver.riccati import kalman_gain, lqr_gain, solve_dare
 from jaxdriver.simulate import (
     generate_experiment,
-    jacobian_population,
-    map_population,
-    noise_rms,
     parameter_columns,
-    predict,
     predict_experiment,
-    predict_population,
     predict_table,
     prediction_jacobian,
     prepare,
-    simulate_noisy,
 )
 
 __all__ = [

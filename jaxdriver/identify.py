@@ -27,10 +27,9 @@ import scipy.signal
 
 from jaxdriver.experiment import PARAM_NAMES, PER_VEHICLE, SEARCH_BOUNDS, DriverParams, Experiment
 from jaxdriver.metrics import ID_WINDOW, window_mask
+from jaxdriver.population import jacobian_population, map_population
 from jaxdriver.simulate import (
     PreparedExperiment,
-    jacobian_population,
-    map_population,
     parameter_columns,
     predict_experiment,
     prepare,
@@ -318,7 +317,7 @@ class SearchSpace:
 def population_cost(params: dict[str, DriverParams], objective: Objective):
     """Cost and ``ok`` of each member of ``params`` (every field with a leading
     population axis ``(P,)``): ``(P,)`` each. Members are spread over the devices
-    (``simulate.map_population``); one compiled program serves every free set and
+    (``population.map_population``); one compiled program serves every free set and
     every choice of trial weights."""
     return map_population(lambda q, o: o.cost(q), params, objective)
 

@@ -347,7 +347,7 @@ _STAND_IN = params_for_vehicle(TABLE5, "fast")
 
 def guard_neuromuscular(w_nm, z_nm):
     """``(w_nm, z_nm)``, or the stand-in's where either is outside its physical range:
-    for what depends on the world alone (``simulate.command_response``)."""
+    for what depends on the world alone (``closedloop.command_response``)."""
     ok = in_range("w_nm", w_nm) & in_range("z_nm", z_nm)
     return jnp.where(ok, w_nm, _STAND_IN["w_nm"]), jnp.where(ok, z_nm, _STAND_IN["z_nm"])
 

@@ -28,10 +28,11 @@ import jax
 import numpy as np
 
 from jaxdriver import identify
+from jaxdriver.closedloop import noise_rms
 from jaxdriver.experiment import NO_PREVIEW_T_P, PARAM_NAMES, DriverParams, Experiment
 from jaxdriver.metrics import ID_WINDOW, window_mask
 from jaxdriver.plant import FAST, Strategy
-from jaxdriver.simulate import noise_rms, prepare
+from jaxdriver.simulate import prepare
 
 NO_PREVIEW_TRIALS = ("A1", "A3", "A4", "A5", "A6", "A8", "A10", "A11", "A12", "A13")
 PREVIEW_TRIALS = ("A2", "A7", "A9", "A14")

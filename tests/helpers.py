@@ -9,6 +9,7 @@ import jax
 import numpy as np
 
 import jaxdriver  # noqa: F401  (float64)
+from jaxdriver.closedloop import noise_rms, predict, trial_signals
 from jaxdriver.experiment import (
     PARAM_NAMES,
     SEARCH_BOUNDS,
@@ -18,7 +19,6 @@ from jaxdriver.experiment import (
     params_for_vehicle,
 )
 from jaxdriver.plant import Conditions, TrialKind
-from jaxdriver.simulate import noise_rms, predict, trial_signals
 
 TS = 0.01
 

@@ -18,7 +18,6 @@ from helpers import TS, forcing
 import jaxdriver as jd
 from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS, Experiment, TrialData
 
-
 # A trial of each kind for each vehicle: no target, target without preview, preview.
 NAMES = ("A3", "A10", "A6", "A13", "A7", "A14")
 N = 400

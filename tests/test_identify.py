@@ -13,12 +13,12 @@ import scipy.signal
 
 from jaxdriver import identify
 from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS
+from jaxdriver.population import predict_population
 from jaxdriver.simulate import (
     generate_experiment,
     parameter_columns,
     params_by_vehicle,
     predict_experiment,
-    predict_population,
 )
 
 WINDOW = (5.0, 20.0)

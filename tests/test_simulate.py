@@ -24,20 +24,13 @@ from helpers import (
     setup,
 )
 
-from jaxdriver import simulate
+from jaxdriver import closedloop, simulate
+from jaxdriver.closedloop import _loop, _target_terms, trial_signals
 from jaxdriver.experiment import TABLE5, TRIALS, Experiment, TrialData
 from jaxdriver.lqg import DriverGains
 from jaxdriver.plant import Sizes
-from jaxdriver.simulate import (
-    _doubling,
-    _loop,
-    _target_terms,
-    map_population,
-    markov_sequence,
-    series_inverse,
-    series_quotient,
-    trial_signals,
-)
+from jaxdriver.population import map_population
+from jaxdriver.sequences import doubling, markov_sequence, series_inverse, series_quotient
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
 
@@ -84,12 +77,12 @@ def test_short_lag_line_equals_the_whole_line():
     register (14 entries instead of 33): the visual channel's lag at the bucket's end
     reads its last entry for the LQR."""
     p, cond, sig, kind = setup("A6", N)
-    b = simulate.lag_buckets(kind)[0]
+    b = closedloop.lag_buckets(kind)[0]
     assert b < kind.sizes.n_long
-    assert simulate.register_sizes(kind, b)[0][1].n_reg < kind.sizes.n_reg
+    assert closedloop.register_sizes(kind, b)[0][1].n_reg < kind.sizes.n_reg
     whole_line = dataclasses.replace(kind, strategy=dataclasses.replace(kind.strategy,
                                                                         lag_lines=()))
-    assert simulate.lag_buckets(whole_line) == (kind.sizes.n_long,)
+    assert closedloop.lag_buckets(whole_line) == (kind.sizes.n_long,)
     short = lambda q: predict_jit(q, cond, sig, kind, TS)
     whole = lambda q: predict_jit(q, cond, sig, whole_line, TS)
     for lag in (0.0, b, b + 0.5, b + 1, -b + 0.5, -b, -b - 0.5):  # tau_ve - tau_vi
@@ -106,12 +99,12 @@ def test_short_register_equals_the_whole_register():
     just past it, on the grid, and with a relative delay beyond the short lag line
     (the whole register, its core covariance extended from the short one)."""
     p, cond, sig, kind = setup("A14", N)
-    short_line = simulate.lag_buckets(kind)[0]
-    registers = [nb for nb, _ in simulate.register_sizes(kind, short_line)]
+    short_line = closedloop.lag_buckets(kind)[0]
+    registers = [nb for nb, _ in closedloop.register_sizes(kind, short_line)]
     assert len(registers) > 2
     whole_register = dataclasses.replace(kind, strategy=dataclasses.replace(
         kind.strategy, response_registers=1))
-    assert len(simulate.register_sizes(whole_register, short_line)) == 1
+    assert len(closedloop.register_sizes(whole_register, short_line)) == 1
     short = lambda q: predict_jit(q, cond, sig, kind, TS)
     whole = lambda q: predict_jit(q, cond, sig, whole_register, TS)
     cases = [{"T_p": (nb - 3 + 0.4) * TS} for nb in registers[:-1]]
@@ -131,9 +124,9 @@ def test_members_take_the_shortest_responses_that_hold_them(trial):
     its relative delay fits that line (a trial without target, whose register is empty,
     included), else the longer lag line with the whole register."""
     kind = setup(trial, N)[3]
-    lengths = simulate.lag_buckets(kind)
-    registers = simulate.register_sizes(kind, lengths[0])
-    pick = lambda n_p, lag: int(simulate.response_branch(registers, lengths, n_p, lag))
+    lengths = closedloop.lag_buckets(kind)
+    registers = closedloop.register_sizes(kind, lengths[0])
+    pick = lambda n_p, lag: int(closedloop.response_branch(registers, lengths, n_p, lag))
     n_ps = [nb - 3 for nb, _ in registers] if kind.sizes.n_reg else [10]
     for i, n_p in enumerate(n_ps):
         assert pick(n_p, 0) == pick(n_p, lengths[0]) == i
@@ -238,7 +231,7 @@ def test_target_terms_are_the_direct_sums(n_prev):
     kind = types.SimpleNamespace(sizes=types.SimpleNamespace(n_prev=n_prev))
     b = 1 << (n_prev - 1).bit_length()
     w0, x_corr, taps = _target_terms(gains, kind, jnp.asarray(F0),
-                                     _doubling(jnp.asarray(kappa0)[None], jnp.asarray(A), b))
+                                     doubling(jnp.asarray(kappa0)[None], jnp.asarray(A), b))
     P = [np.linalg.matrix_power(A, t) for t in range(n_prev)]
     w = [sum(P[k - s] @ M[:, k] for k in range(s, n_prev)) for s in range(n_prev)]
     m = [sum(M[:, k] * F0[k - s] for k in range(s, n_prev)) for s in range(n_prev)]
