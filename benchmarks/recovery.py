@@ -130,6 +130,28 @@ def summarise(runs: list[dict]) -> dict:
     return out
 
 
+def markdown(summary: dict) -> str:
+    """The summary as a markdown table: per parameter and driver the truth, the median
+    error, the spread over the realisations against the median standard error."""
+    drivers = list(summary)
+    head = "| parameter | " + " | ".join(
+        f"{d}: true, median error, spread / s.e." for d in drivers) + " |"
+    lines = [head, "|---|" + "---:|" * len(drivers)]
+    for label in summary[drivers[0]]["parameters"]:
+        cells = []
+        for d in drivers:
+            r = summary[d]["parameters"][label]
+            if "median_error_s" in r:
+                err = f"{r['median_error_s']:+.3f} s"
+            else:
+                err = f"{100 * r['median_relative_error']:+.1f} %"
+            se = r["median_standard_error"]
+            ratio = "" if not se or r["spread"] is None else f"{r['spread']:.3g} / {se:.3g}"
+            cells.append(f"{r['true']:g}, {err}, {ratio}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--drivers", type=_ints, default=[2, 4])
@@ -173,7 +195,10 @@ def main():
                          "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")},
               "summary": summarise(runs), "runs": runs}
     args.out.write_text(json.dumps(result, indent=1))
-    print(json.dumps(result["summary"], indent=1))
+    print(markdown(result["summary"]))
+    for d, r in result["summary"].items():
+        print(d, "VAF / bound:", {k: round(v, 3) for k, v in sorted(r["vaf_ratio"].items())},
+              "noise ratio:", [round(x, 3) for x in r["noise_ratio"]])
     print(f"wrote {args.out}")
 
 

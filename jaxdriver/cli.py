@@ -4,7 +4,7 @@ otoliths), in JAX.
 
     jaxdriver demo [--out DIR] [--quick] [--resume]   the built-in study, figures, report
     jaxdriver generate OUT_DIR [--params P.json] [--trials A1,A7] [--seed N]
-                       [--duration 120] [--Ts 0.01] [--noise/--no-noise]
+                       [--noise-seed N] [--duration 120] [--Ts 0.01] [--noise/--no-noise]
     jaxdriver simulate EXP_DIR --params P.json --out OUT_DIR [--Ts TS]
     jaxdriver bj EXP_DIR --out OUT_DIR
     jaxdriver identify EXP_DIR [EXP_DIR ...] --out OUT_DIR [--resume] ...
@@ -103,7 +103,7 @@ def cmd_generate(args) -> None:
          f" ({'with' if args.noise else 'without'} driver noise) ...")
     t0 = time.perf_counter()
     exp = generate_experiment(table, trials=trials, seed=args.seed, duration=args.duration,
-                              Ts=args.Ts, noise=args.noise)
+                              Ts=args.Ts, noise=args.noise, noise_seed=args.noise_seed)
     io.write_files(args.out_dir, io.experiment_files(exp))
     _log(f"wrote {args.out_dir} ({time.perf_counter() - t0:.1f} s)")
 
@@ -378,9 +378,28 @@ DEMO_FULL = {"drivers": (1, 2, 3, 4, 5), "Ts": TS_DEFAULT, "population": 16,
              "generations": 40, "max_iter": 30, "strategy": "fast"}
 
 
+def demo_data(data: Path, truth: Path, drivers, *, seed: int, trials, duration: float,
+              Ts: float, resume: bool) -> list[str]:
+    """The demo's experiments, ``data / driver<k>`` for each synthetic driver ``k``: one
+    forcing for all (from ``seed``; the averaged data needs it), driver ``k``'s noise
+    from ``seed + k``; each driver's true parameters in ``truth / driver<k>.json``.
+    With ``resume`` an experiment already there is kept. Returns the folder names."""
+    names = [f"driver{k}" for k in drivers]
+    for k, name in zip(drivers, names):
+        if resume and (data / name / "experiment.json").exists():
+            _log(f"{name} data: finished before, reused")
+        else:
+            cmd_generate(argparse.Namespace(
+                out_dir=data / name, params=None, driver=k, trials=trials, seed=seed,
+                noise_seed=seed + k, duration=duration, Ts=Ts, noise=True))
+        io.write_files(truth, {f"{name}.json": io.json_text(SYNTHETIC_DRIVERS[k - 1])})
+    return names
+
+
 def cmd_demo(args) -> None:
     """The built-in study on synthetic data: generate each synthetic driver's 14 trials
-    (its own seed), identify each driver (Box-Jenkins, the four steps, separate sets)
+    (the same forcing, from ``--seed``; driver k's noise from ``--seed + k``), identify
+    each driver (Box-Jenkins, the four steps, separate sets)
     and, with several drivers, their averaged data; print Table 4 and the parameters
     against the truth; draw the figures and write the report."""
     from jaxdriver.report import load_results, mean_vaf, parameter_rows, write_report
@@ -394,16 +413,9 @@ def cmd_demo(args) -> None:
         raise io.InputError(f"{out}: an earlier demo is there; pass --resume to reuse its "
                             "finished stages or choose another --out")
     t0 = time.perf_counter()
-    names = [f"driver{k}" for k in sizes["drivers"]]
-    for k, name in zip(sizes["drivers"], names):
-        truth = results / "truth" / f"{name}.json"
-        if args.resume and (data / name / "experiment.json").exists():
-            _log(f"{name} data: finished before, reused")
-        else:
-            cmd_generate(argparse.Namespace(
-                out_dir=data / name, params=None, driver=k, trials=args.trials,
-                seed=args.seed + k, duration=args.duration, Ts=pick("Ts"), noise=True))
-        io.write_files(truth.parent, {truth.name: io.json_text(SYNTHETIC_DRIVERS[k - 1])})
+    names = demo_data(data, results / "truth", sizes["drivers"], seed=args.seed,
+                      trials=args.trials, duration=args.duration, Ts=pick("Ts"),
+                      resume=args.resume)
     cmd_identify(argparse.Namespace(
         exp_dirs=[data / n for n in names], out=results, seed=args.seed,
         population=pick("population"), generations=pick("generations"),
@@ -464,7 +476,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"synthetic driver 1..{len(SYNTHETIC_DRIVERS)} instead of --params "
                         "(1 is Table 5)")
     g.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the forcing and the noise")
+    g.add_argument("--seed", type=int, default=0, help="seed of the forcing (and the noise)")
+    g.add_argument("--noise-seed", type=int,
+                   help="seed of the driver noise (default: --seed); drivers generated with "
+                        "one --seed and their own --noise-seed share the forcing, as for "
+                        "averaged data")
     g.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
     g.add_argument("--Ts", type=_positive, default=TS_DEFAULT, help="sample time, s")
     g.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
@@ -519,7 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--resume", action="store_true",
                    help="continue an interrupted demo in --out, reusing its finished stages")
     d.add_argument("--seed", type=int, default=0,
-                   help="base seed: driver k's experiment uses seed + k")
+                   help="seed of the forcing, which every driver shares (the averaged data "
+                        "needs it); driver k's noise uses seed + k")
     d.add_argument("--trials", help="comma-separated trial names (default: A1..A14)")
     d.add_argument("--duration", type=_positive, default=120.0, help="seconds per trial")
     d.add_argument("--Ts", type=_positive,

@@ -200,9 +200,12 @@ def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
 
 
 def generate_experiment(table: dict, *, trials=None, seed: int = 0, duration: float = 120.0,
-                        Ts: float = 0.01, noise: bool = True) -> Experiment:
+                        Ts: float = 0.01, noise: bool = True,
+                        noise_seed: int | None = None) -> Experiment:
     """A synthetic experiment: Table 2 forcing drawn from ``seed`` and steering from the
-    model with parameters ``table`` (driver noise on by default)."""
+    model with parameters ``table``, with driver noise (default) drawn from
+    ``noise_seed`` (default ``seed``). Drivers given one ``seed`` and their own
+    ``noise_seed`` drive the same forcing, as the paper's did (its averaged data)."""
     names = list(TRIALS) if trials is None else list(trials)
     unknown = [n for n in names if n not in TRIALS]
     if unknown:
@@ -214,7 +217,7 @@ def generate_experiment(table: dict, *, trials=None, seed: int = 0, duration: fl
     out = {}
     for name in names:
         spec = TRIALS[name]
-        k_force, k_noise = jax.random.split(jax.random.fold_in(key, int(name[1:])))
+        k_force, _ = jax.random.split(jax.random.fold_in(key, int(name[1:])))
         f = generate_forcing(k_force, spec, n_samples, Ts)
         out[name] = TrialData(spec, *(np.asarray(x) for x in (f.f_t, f.f_v, f.f_w, f.f_v_dot)))
     experiment = Experiment(Ts, out)
@@ -225,7 +228,9 @@ def generate_experiment(table: dict, *, trials=None, seed: int = 0, duration: fl
             cond, sig = jax.tree.map(operator.itemgetter(i), (g.cond, g.sig))
             p = params[g.vehicles[i]]
             if noise:
-                k_noise = jax.random.fold_in(jax.random.PRNGKey(seed), 1000 + int(name[1:]))
+                k_noise = jax.random.fold_in(
+                    jax.random.PRNGKey(seed if noise_seed is None else noise_seed),
+                    1000 + int(name[1:]))
                 pred = _simulate_noisy_jit(p, cond, sig, g.kind, Ts, k_noise)
             else:
                 pred = _predict_jit(p, cond, sig, g.kind, Ts)

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from helpers import copy_experiment, edit_csv
 
-from jaxdriver.cli import compilation_cache_dir, main
-from jaxdriver.experiment import TABLE5
+from jaxdriver.cli import _averaged, compilation_cache_dir, demo_data, main
+from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5
+from jaxdriver.io import load_experiment
 from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 
@@ -70,6 +71,31 @@ def test_noise_free_generation_is_reproduced_by_simulate(tmp_path, params_file):
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert summary["trials"]["A10"]["vaf"] > 100 - 1e-9
     assert summary["trials"]["A3"]["vaf"] > 100 - 1e-9
+
+
+def test_demo_drivers_share_the_forcing_and_not_the_noise(tmp_path, experiment_dir):
+    """The demo's experiments (``demo_data``) drive one forcing, so the averaged data
+    can be formed; each driver has its own noise. ``--noise-seed`` equal to ``--seed``
+    is the default."""
+    names = demo_data(tmp_path / "data", tmp_path / "truth", (1, 2), seed=1, trials="A10",
+                      duration=3.0, Ts=0.01, resume=False)
+    exps = {n: load_experiment(tmp_path / "data" / n) for n in names}
+    a, b = (exps[n].trials["A10"] for n in names)
+    for k in ("f_t", "f_v", "f_w", "f_v_dot"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert np.abs(a.delta - b.delta).max() > 1e-3
+    averaged = _averaged({n: (tmp_path / "data" / n, e) for n, e in exps.items()})
+    np.testing.assert_allclose(averaged.trials["A10"].delta, (a.delta + b.delta) / 2)
+    assert json.loads((tmp_path / "truth" / "driver2.json").read_text()) == \
+        SYNTHETIC_DRIVERS[1]
+    # Driver 1's noise from seed + 1; the same noise seed as the forcing reproduces the
+    # plain experiment (seed 1, Table 5 = driver 1).
+    again = tmp_path / "again"
+    assert main(["generate", str(again), "--trials", "A10", "--duration", "3", "--seed", "1",
+                 "--noise-seed", "1"]) == 0
+    np.testing.assert_array_equal(load_experiment(again).trials["A10"].delta,
+                                  load_experiment(experiment_dir).trials["A10"].delta)
+    assert np.abs(a.delta - load_experiment(again).trials["A10"].delta).max() > 1e-3
 
 
 def set_json(path, fn):
