@@ -5,20 +5,21 @@ the same shapes).
 For each driver and seed: ``generate_experiment`` (14 trials x 120 s, ``Ts = 0.01``,
 driver noise, forcing and noise from the seed), a Box-Jenkins fit of every trial, and
 ``identify_driver`` (steps 1-4; the separate sets only for the seeds in
-``--separate-seeds``, they cost ~4x the single set). Per parameter it reports the median
+``--separate-seeds``, they cost 1.5-3x the single set). Per parameter it reports the median
 error against the truth (relative for scales, in seconds for delays and times), the
 spread over the realisations (sample standard deviation) beside the median standard
 error the refinement reports, and the single (and separate) sets' VAF as a fraction of
-the Box-Jenkins bound on both windows.
+the Box-Jenkins bound on both windows (the mean over trials of the per-trial ratio).
+Only parameters that some step freed are summarised.
 
     python benchmarks/recovery.py [--drivers 2,4] [--seeds 0,1,2,3,4]
                                   [--separate-seeds 0] [--population 16]
                                   [--generations 40] [--Ts 0.01] [--duration 120]
-                                  [--trials A1,...] [--work DIR]
+                                  [--trials A1,...] [--work DIR] [--out FILE]
 
 Each realisation's result is kept under ``--work`` (default
-``benchmarks/results/recovery_runs/``, not committed) and reused by a rerun, so an
-interrupted benchmark continues. Writes ``benchmarks/results/recovery.json``.
+``benchmarks/results/recovery_runs/``, not committed) with its settings, and reused by
+a rerun with the same settings, so an interrupted benchmark continues. Writes ``benchmarks/results/recovery.json``.
 """
 
 from __future__ import annotations
@@ -109,9 +110,12 @@ def summarise(runs: list[dict]) -> dict:
     for driver in sorted({r["driver"] for r in runs}):
         rs = [r for r in runs if r["driver"] == driver]
         rows = {}
+        freed = set.intersection(*(set(r["standard_errors"]) for r in rs))
         for label, true in rs[0]["truth"].items():
+            if label not in freed:
+                continue
             found = np.array([r["found"][label] for r in rs])
-            se = [r["standard_errors"][label] for r in rs if label in r["standard_errors"]]
+            se = [r["standard_errors"][label] for r in rs]
             seconds = label.split(" ")[0] in DELAYS
             err = found - true if seconds else (found - true) / true
             rows[label] = {
@@ -121,7 +125,7 @@ def summarise(runs: list[dict]) -> dict:
                 ("median_abs_error_s" if seconds else "median_abs_relative_error"):
                     float(np.median(np.abs(err))),
                 "spread": float(np.std(found, ddof=1)) if len(rs) > 1 else None,
-                "median_standard_error": float(np.median(se)) if se else None}
+                "median_standard_error": float(np.median(se))}
         ratios = {k: float(np.mean([r["vaf_ratio"][k] for r in rs if k in r["vaf_ratio"]]))
                   for k in {k for r in rs for k in r["vaf_ratio"]}}
         out[f"driver{driver}"] = {"realisations": len(rs), "parameters": rows,
@@ -178,13 +182,19 @@ def main():
     runs = []
     for driver in args.drivers:
         for seed in args.seeds:
+            settings = {"Ts": args.Ts, "duration": args.duration, "trials": trials,
+                        "population": args.population, "generations": args.generations,
+                        "separate": seed in args.separate_seeds}
             path = args.work / f"driver{driver}_seed{seed}.json"
             if path.exists():
-                runs.append(json.loads(path.read_text()))
-                continue
+                saved = json.loads(path.read_text())
+                if saved.get("settings") == settings:
+                    runs.append(saved)
+                    continue
             print(f"driver {driver}, seed {seed} ({time.perf_counter() - t0:.0f} s)", flush=True)
-            run = one_realisation(driver, seed, seed in args.separate_seeds, options,
+            run = one_realisation(driver, seed, settings["separate"], options,
                                   Ts=args.Ts, duration=args.duration, trials=trials)
+            run["settings"] = settings
             path.write_text(json.dumps(run, indent=1))
             runs.append(run)
     result = {"config": {"drivers": args.drivers, "seeds": args.seeds,

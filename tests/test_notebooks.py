@@ -34,7 +34,9 @@ def test_every_notebook_is_run_here_and_stored_without_outputs():
 
 
 @pytest.mark.parametrize("name", sorted(REDUCED))
-def test_notebook_runs_top_to_bottom(name):
+def test_notebook_runs_top_to_bottom(name, monkeypatch):
+    # The kernel draws inline (PNG outputs) only when no backend is forced on it.
+    monkeypatch.delenv("MPLBACKEND", raising=False)
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     params = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
     assert len(params) == 1, f"{name}: one cell tagged 'parameters'"

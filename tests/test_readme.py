@@ -35,30 +35,32 @@ def test_python_blocks_run(tmp_path):
     assert "README blocks done" in out.stdout
 
 
+def verbs() -> dict:
+    return next(a for a in build_parser()._actions if isinstance(a.choices, dict)).choices
+
+
 def test_command_lines_use_existing_options():
-    subparsers = next(a for a in build_parser()._actions if a.choices and
-                      isinstance(a.choices, dict)).choices
+    subparsers = verbs()
     lines = [c for part in command_lines() for c in part.split(" && ")
              if c.startswith("jaxdriver ")]
-    verbs = {line.split()[1] for line in lines}
-    assert verbs == set(subparsers), verbs  # every verb shown, none unknown
+    assert {line.split()[1] for line in lines} == set(subparsers)  # every verb, none unknown
     for line in lines:
         verb = line.split()[1]
         known = subparsers[verb]._option_string_actions
-        for option in re.findall(r"--[a-z][a-z-]*", line):
-            if option in ("--noise/--no-noise",):
-                continue
+        for option in re.findall(r"--[A-Za-z][\w-]*", line):
             assert option in known, f"README: jaxdriver {verb} has no option {option}"
 
 
 def test_ci_runs_the_readme_test_command():
     test_command = next(c for c in command_lines() if "pytest" in c)
-    assert test_command in (ROOT / ".ci/run").read_text()
+    script = [line for line in (ROOT / ".ci/run").read_text().splitlines()
+              if line.strip() and not line.startswith("#")]
+    assert script[-1] == test_command
 
 
-@pytest.mark.parametrize("verb", ["generate", "simulate", "bj", "identify", "report", "demo"])
+@pytest.mark.parametrize("verb", sorted(verbs()))
 def test_every_option_has_help(verb):
-    parser = next(a for a in build_parser()._actions if isinstance(a.choices, dict)).choices[verb]
+    parser = verbs()[verb]
     for action in parser._actions:
         if action.option_strings and action.dest != "help":
             assert action.help, f"{verb} {action.option_strings[0]}: no help text"
