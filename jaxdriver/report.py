@@ -229,6 +229,10 @@ def vaf_figure(drivers) -> Figure:
     driver, identification and validation windows side by side."""
     fig = Figure(figsize=(12, 2.6 * len(drivers) + 0.6), layout="constrained")
     axes = fig.subplots(len(drivers), 2, squeeze=False, sharey=True)
+    # A VAF below zero (a model worse than none on that window) stays visible.
+    lowest = min([0.0] + [e[m][k] for dr in drivers for e in dr.results["vaf"].values()
+                          for m in MODELS if m in e for k in ("vaf_id", "vaf_val")
+                          if e[m].get(k) is not None])
     for row, dr in zip(axes, drivers):
         trials = dr.trials
         x = np.arange(len(trials))
@@ -242,11 +246,13 @@ def vaf_figure(drivers) -> Figure:
                 ax.text(0.5, 0.5, "the records end before this window", ha="center",
                         transform=ax.transAxes, color="0.4")
             ax.set_xticks(x, trials)
-            ax.set_ylim(0, 100)
+            ax.set_ylim(0 if lowest >= 0 else lowest - 5, 100)
+            ax.axhline(0, color="0.3", lw=0.6)
             ax.set_title(f"{dr.name}: {window[0]:g}-{window[1]:g} s", fontsize=10)
             ax.grid(axis="y", alpha=0.3)
         row[0].set_ylabel("VAF (%)")
-    axes[0, 1].legend(loc="lower right", fontsize=8)
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside upper right", ncols=3, fontsize=8)
     fig.suptitle("Variance accounted for per trial (cf. paper Fig. 7)")
     return fig
 
@@ -280,7 +286,7 @@ def parameters_figure(drivers) -> Figure:
         name = label.partition(" (")[0]
         ax.set_title(label, fontsize=10)
         ax.set_ylabel(PARAM_UNITS[name])
-        ax.set_xticks(x, [d.name for d in individual])
+        ax.set_xticks(x, [d.name.removeprefix("driver") for d in individual])
         ax.set_xlabel("driver")
         ax.grid(alpha=0.3)
     for ax in axes[len(labels):]:
