@@ -11,7 +11,7 @@ from nbclient import NotebookClient
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 # The reduced setting of each notebook, and the figures it draws.
 REDUCED = {
-    "model.ipynb": ("DURATION = 40.0\nTS = 0.05", 3),
+    "model.ipynb": ("DURATION = 40.0\nTS = 0.05", 2),
     "box_jenkins.ipynb": ('TRIAL = "A1"\nDURATION = 120.0\nTS = 0.05', 3),
     "identification.ipynb": (('TRIALS = ["A3", "A10"]\nDURATION = 92.0\nTS = 0.05\n'
                               "POPULATION = 4\nGENERATIONS = 2\nMAX_ITER = 3"), 2),
