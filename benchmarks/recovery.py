@@ -43,27 +43,6 @@ def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
 
-def flatten(table: dict) -> dict[str, float]:
-    """A parameter table (per-vehicle values as objects) as ``{label: value}``, labels
-    as ``SearchSpace.labels``; ``T_t (fast)`` is held at 0 and left out."""
-    out = {}
-    for name, value in table.items():
-        if isinstance(value, dict):
-            out.update({f"{name} ({v})": float(x) for v, x in value.items()
-                        if (name, v) != ("T_t", "fast")})
-        else:
-            out[name] = float(value)
-    return out
-
-
-def standard_errors(result: dict) -> dict[str, float]:
-    """Per label the standard error of the last step that freed it."""
-    out = {}
-    for record in result["steps"].values():
-        out.update(record["standard_errors"])
-    return out
-
-
 def vaf_ratios(vaf: dict) -> dict[str, float]:
     """Mean over trials of each set's VAF over the bound's, per window."""
     out = {}
@@ -83,6 +62,7 @@ def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
     from jaxdriver.cli import _fit_bj, _vaf_table
     from jaxdriver.experiment import SYNTHETIC_DRIVERS, TABLE5
     from jaxdriver.procedure import identify_driver
+    from jaxdriver.report import parameter_rows, standard_errors
     from jaxdriver.simulate import generate_experiment
 
     truth = SYNTHETIC_DRIVERS[driver - 1]
@@ -95,8 +75,9 @@ def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
         exp, models, TABLE5, key=jax.random.PRNGKey(seed), options=options,
         separate=separate, log=lambda msg: print(f"  [{driver}/{seed}] {msg}", flush=True))
     vaf = _vaf_table(exp, preds["single"], preds["separate"], models)
-    return {"driver": driver, "seed": seed, "truth": flatten(truth),
-            "found": flatten(result["params"]), "standard_errors": standard_errors(result),
+    return {"driver": driver, "seed": seed, "truth": dict(parameter_rows(truth)),
+            "found": dict(parameter_rows(result["params"])),
+            "standard_errors": standard_errors(result),
             "noise_ratio": result["noise_ratio"], "vaf": vaf, "vaf_ratio": vaf_ratios(vaf),
             "seconds": {"generate": t_gen, "box_jenkins": t_bj,
                         "steps": {k: s["seconds"] for k, s in result["steps"].items()},
