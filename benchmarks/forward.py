@@ -161,7 +161,6 @@ def main():
         return _baseline_child(sys.argv[2])
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--batch", type=int, default=1, help="members vmapped at a time")
     ap.add_argument("--population", type=int, default=100)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
     args = ap.parse_args()
@@ -179,7 +178,7 @@ def main():
     jax.block_until_ready(f_b(single, prepared))
     compile_b = time.perf_counter() - t0
     pop = population(pop_size)
-    f_c = jax.jit(lambda q, e: predict_population(q, e, batch_size=args.batch))
+    f_c = jax.jit(lambda q, e: predict_population(q, e))
     t0 = time.perf_counter()
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0
@@ -192,7 +191,7 @@ def main():
         return sum(jnp.mean(weights[n] * preds[n].delta) for n in preds)
 
     vg = jax.value_and_grad(loss)
-    f_d = jax.jit(lambda q: map_population(vg, q, batch_size=args.batch))
+    f_d = jax.jit(lambda q: map_population(vg, q))
     t0 = time.perf_counter()
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
@@ -251,7 +250,7 @@ def main():
 
     result = {
         "config": {"Ts": Ts, "duration_s": duration, "trials": 14, "population": pop_size,
-                   "batch_size": args.batch, "devices": jax.device_count(),
+                   "devices": jax.device_count(),
                    "baseline_openblas_threads": _USER_OPENBLAS or os.cpu_count(),
                    "machine": platform.processor() or platform.machine(),
                    "jax": jax.__version__},

@@ -1,17 +1,24 @@
-"""Reproducer: XLA's CPU runtime deadlocks on a vmapped Riccati doubling (jax 0.10.2),
-the reason for ``jax<0.10`` in pyproject.toml.
+"""Reproducer: XLA's CPU runtime deadlocks on a vmapped Riccati doubling (jax 0.10.2).
 
 The core Kalman DARE of a preview trial (register cut at 109 entries, 139 states) for
 eight parameter sets of the search box, solved by ``riccati._sda`` under ``vmap``:
-under jax/jaxlib 0.10.2 the program often never finishes, every thread idle (waiting on
-the thunk executor's events); under 0.7.2, 0.8.3 and 0.9.2 it finishes in seconds
-(docs/performance.md, "jax versions"). With 0.10.2,
-``--xla_cpu_enable_concurrency_optimized_scheduler=false`` let this program finish
-(11 of 11 runs against 0 of 8), but the test suite still hung elsewhere (a population
-split over two devices by ``shard_map``; an unbatched 600-sample prediction).
+under jax/jaxlib 0.10.2 on a 2-core machine the program usually never finishes, every
+thread idle; under 0.7.2, 0.8.3 and 0.9.2 it finishes in seconds.
 
-    python benchmarks/xla_cpu_deadlock.py            # defaults: may hang
-    python benchmarks/xla_cpu_deadlock.py --workaround
+The mechanism (native stacks of a hung run, gdb): jaxlib 0.10's LAPACK kernels split a
+batch of matrices over XLA's intra-op thread pool (``ParallelBatchMap`` in
+``jaxlib/cpu/lapack_kernels.cc``) and block the calling thread, itself a thread of that
+pool, until the chunks are done. Two such kernels at once (here ``dgesdd`` and
+``dtrsm`` of the vmapped doubling) hold both threads of a 2-core pool, each waiting for
+chunks queued behind the other. With one thread in the pool (a one-core affinity mask)
+the kernels run their batch inline and the program finishes. jaxdriver's own programs
+call LAPACK on single matrices only (populations run member by member,
+``map_population``; the Jacobian's tangents share one primal), so they are not
+affected; vmapping the solvers over parameter sets, as the tests do, is: the reason
+for ``jax<0.10`` in pyproject.toml.
+
+    python benchmarks/xla_cpu_deadlock.py             # may hang under jax 0.10
+    python benchmarks/xla_cpu_deadlock.py --one-core  # finishes
 
 Exits 0 when the solve finished within ``--timeout`` seconds, 1 when it hung.
 """
@@ -39,16 +46,12 @@ print("finished")
 """
 
 
-def run(workaround: bool, timeout: float) -> bool:
+def run(one_core: bool, timeout: float) -> bool:
     tests = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests")
-    env = dict(os.environ)
-    flags = env.get("XLA_FLAGS", "")
-    if workaround:
-        flags += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-    env["XLA_FLAGS"] = flags.strip()
+    pin = (lambda: os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})) if one_core else None
     try:
-        out = subprocess.run([sys.executable, "-c", CHILD.format(tests=tests)], env=env,
-                             capture_output=True, text=True, timeout=timeout)
+        out = subprocess.run([sys.executable, "-c", CHILD.format(tests=tests)],
+                             capture_output=True, text=True, timeout=timeout, preexec_fn=pin)
     except subprocess.TimeoutExpired:
         return False
     if out.returncode:
@@ -58,11 +61,11 @@ def run(workaround: bool, timeout: float) -> bool:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--workaround", action="store_true",
-                    help="turn XLA's concurrency-optimised scheduler off")
+    ap.add_argument("--one-core", action="store_true",
+                    help="run the program on one core (XLA's thread pool then has one thread)")
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds (default 60)")
     args = ap.parse_args()
-    ok = run(args.workaround, args.timeout)
+    ok = run(args.one_core, args.timeout)
     print("finished" if ok else f"hung (no result within {args.timeout:g} s)")
     sys.exit(0 if ok else 1)
 

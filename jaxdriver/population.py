@@ -14,15 +14,16 @@ from jaxdriver.experiment import PARAM_NAMES, DriverParams
 from jaxdriver.simulate import PreparedExperiment, predict_experiment, prediction_jacobian
 
 
-def map_population(fn, params, *args, batch_size: int = 1):
+def map_population(fn, params, *args):
     """``fn(member, *args)`` for each member of a population (``params`` with a leading
     population axis on every leaf), results stacked along axis 0.
 
     The population is split evenly over the local devices (on the CPU one per core
-    after ``jaxdriver.configure_cpu()``); on each device members run one at a time,
-    or ``batch_size`` at a time vmapped. One at a time is the default: vmapped, a
-    ``while_loop`` runs every member to the slowest one's iteration count and a ``cond``
-    runs both branches (see ``predict_experiment``).
+    after ``jaxdriver.configure_cpu()``); on each device the members run one at a time
+    (``lax.map``), not vmapped: vmapped, a ``while_loop`` runs every member to the
+    slowest one's iteration count, a ``cond`` runs both branches (see
+    ``predict_experiment``), and jaxlib 0.10's batched LAPACK kernels can deadlock
+    XLA's CPU thread pool (``benchmarks/xla_cpu_deadlock.py``).
     ``args`` are shared by all members. Pure: jit and grad apply.
     """
     size = jax.tree.leaves(params)[0].shape[0]
@@ -34,8 +35,7 @@ def map_population(fn, params, *args, batch_size: int = 1):
                               params)
 
     def local(q, *a):
-        b = min(batch_size, per_device)
-        return jax.lax.map(lambda m: fn(m, *a), q, batch_size=b if b > 1 else None)
+        return jax.lax.map(lambda m: fn(m, *a), q)
 
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(np.array(devices), ("pop",))
@@ -46,20 +46,17 @@ def map_population(fn, params, *args, batch_size: int = 1):
     return jax.tree.map(lambda x: x[:size], out) if pad else out
 
 
-@functools.partial(jax.jit, static_argnames=("batch_size",))
+@jax.jit
 def predict_population(params: dict[str, DriverParams], prepared: PreparedExperiment,
-                       active: dict | None = None, *, batch_size: int = 1
-                       ) -> dict[str, Prediction]:
+                       active: dict | None = None) -> dict[str, Prediction]:
     """``predict_experiment`` for a population: each field of ``params`` has a leading
     population axis (see ``map_population``). Compiled once per shapes."""
-    return map_population(predict_experiment, params, prepared, active,
-                          batch_size=batch_size)
+    return map_population(predict_experiment, params, prepared, active)
 
 
-@functools.partial(jax.jit, static_argnames=("free", "batch_size"))
+@functools.partial(jax.jit, static_argnames=("free",))
 def jacobian_population(params: dict[str, DriverParams], prepared: PreparedExperiment,
-                        active: dict | None = None, *, free: tuple[str, ...] = PARAM_NAMES,
-                        batch_size: int = 1):
+                        active: dict | None = None, *, free: tuple[str, ...] = PARAM_NAMES):
     """``prediction_jacobian`` for a population (see ``map_population``)."""
     return map_population(functools.partial(prediction_jacobian, free=free), params,
-                          prepared, active, batch_size=batch_size)
+                          prepared, active)

@@ -4,8 +4,11 @@ branches): forward mode (``prediction_jacobian``) against finite differences and
 against reverse mode, on a trial of each kind and vehicle, on and off the sample grid;
 infeasible members in a population. One program serves them: a population Jacobian
 (``jacobian_population``) whose primal outputs are also the finite differences'
-predictions. (The Jacobian against plain jvps of its columns: test_identify.py, on a
-smaller experiment whose programs that file compiles anyway.)"""
+predictions; a second, the gradient, checks reverse mode. Both are compiled for the
+``LEAN`` estimator, which compiles in about half the time of ``FAST``; the same
+derivative rules serve both (``FAST``'s derivatives: test_identify.py, against central
+differences and against plain jvps of the Jacobian's columns, on a smaller
+experiment whose programs that file compiles anyway)."""
 
 import functools
 
@@ -31,7 +34,7 @@ def experiment():
     exp = Experiment(TS, {n: TrialData(TRIALS[n], **{k: forcing(n, N)[k] for k in
                                                      ("f_t", "f_v", "f_v_dot", "f_w")})
                           for n in NAMES})
-    prepared = jd.prepare(exp)
+    prepared = jd.prepare(exp, strategy=jd.LEAN)
     assert len(prepared.groups) == 3
     return prepared
 
@@ -142,9 +145,6 @@ def gradient():
     return w, jax.jit(jax.grad(loss))
 
 
-# Compiling this experiment's gradient aborted XLA (SIGABRT in the compile, jax 0.9.2,
-# tests' optimisation level, 2026-12-21): skipped, not passed, until resolved (issue 33).
-@pytest.mark.skip(reason="XLA aborts compiling the 3-group gradient (jax 0.9.2); issue 33")
 @pytest.mark.parametrize("off_grid", [False, True], ids=["on_grid", "off_grid"])
 def test_forward_mode_equals_reverse_mode(off_grid):
     """``w' (J v) = (J' w)' v``, the gradient by reverse mode (the transposed tangent

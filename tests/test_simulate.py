@@ -177,14 +177,12 @@ def test_grouped_experiment_equals_trial_by_trial():
         assert rel(preds[n].delta, np.asarray(one.delta)) < 1e-12, n
 
 
-@pytest.mark.parametrize("batch_size", [1, 2])
-def test_population_split_over_devices_equals_the_loop(batch_size):
-    """map_population pads an uneven population over the devices and drops the pad;
-    members one at a time or vmapped in pairs."""
+def test_population_split_over_devices_equals_the_loop():
+    """map_population pads an uneven population over the devices and drops the pad."""
     _, cond, sig, kind = setup("A1", 300)
     pop = random_params(3, seed=2)
     out = jax.jit(lambda q: map_population(
-        lambda m: predict_jit(m, cond, sig, kind, TS), q, batch_size=batch_size))(pop)
+        lambda m: predict_jit(m, cond, sig, kind, TS), q))(pop)
     assert out.delta.shape == (3, 300)
     for i in range(3):
         one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
