@@ -131,8 +131,9 @@ def time_trial(t, delta, forcing, preview=False):
 def driver_table(seeds) -> list[dict]:
     """Issue 36's table: on the built-in 14-trial experiment (Table 5, driver noise) of
     each seed, per trial the VAF of the noise-free true model and of the bound (the
-    simulated `fit_trial` model) on both windows, and the largest root modulus of the
-    bound's F_i, C, D."""
+    simulated `fit_trial` model) on both windows, the gap's two parts (the bound's
+    deterministic error variance and twice its covariance with the noise, in points of
+    the steering's variance), and the largest root modulus of the bound's F_i, C, D."""
     from jaxdriver.experiment import TABLE5
     from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
     from jaxdriver.simulate import generate_experiment
@@ -149,9 +150,17 @@ def driver_table(seeds) -> list[dict]:
                                                                    trial.spec.uses_preview))
             row = {"seed": seed, "trial": name, "nk": summary["nk"],
                    "bound_vaf_id": summary["vaf_id"], "bound_vaf_val": summary["vaf_val"]}
+            sim = model.simulate(np.stack([forcing[k] for k in summary["inputs"]], axis=1))
             for key, window in (("id", ID_WINDOW), ("val", VAL_WINDOW)):
                 mask = window_mask(t, window)
-                row[f"true_vaf_{key}"] = vaf(trial.delta[mask], clean.trials[name].delta[mask])
+                y, c = trial.delta[mask], clean.trials[name].delta[mask]
+                row[f"true_vaf_{key}"] = vaf(y, c)
+                # The gap's parts: with sim = c + err and y = c + noise,
+                # VAF(bound) - VAF(true) = (2 cov(err, noise) - var(err)) / var(y).
+                err, noise = sim[mask] - c, y - c
+                row[f"err_var_pts_{key}"] = 100 * float(np.var(err) / np.var(y))
+                row[f"err_noise_cov2_pts_{key}"] = 100 * float(
+                    2 * np.mean((err - err.mean()) * (noise - noise.mean())) / np.var(y))
             row["max_root"] = max(float(np.max(np.abs(np.roots(p)))) if len(p) > 1 else 0.0
                                   for p in (*model.F, model.C, model.D))
             rows.append(row)

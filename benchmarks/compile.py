@@ -69,13 +69,19 @@ def main():
     duration = 20.0 if args.quick else 120.0
     import jax
 
-    result = {"config": {"Ts": 0.01, "duration_s": duration, "trials": 14,
-                         "machine": platform.processor() or platform.machine(),
-                         "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")}}
+    # A run of some programs updates their entries and keeps the others' (each entry
+    # carries its own date and jax version).
+    result = json.loads(args.out.read_text()) if args.out.exists() else {}
+    config = {"Ts": 0.01, "duration_s": duration, "trials": 14,
+              "machine": platform.processor() or platform.machine()}
+    if result.get("config", config) != config:
+        result = {}  # another set-up: start afresh
+    result["config"] = config
     names = {"b": "prediction", "g": "jacobian", "d": "gradient"}
     for strategy in args.strategies.split(","):
         for program in args.programs.split(","):
             r = measure(program, strategy, duration)
+            r.update(jax=jax.__version__, date=time.strftime("%Y-%m-%d"))
             result[f"{program}_{names[program]}_{strategy}"] = r
             print(f"({program}) {names[program]:10s} {strategy:4s}: compile "
                   f"{r['compile_s']:6.1f} s, run {r['run_s']:.3f} s", flush=True)
