@@ -14,8 +14,8 @@ chunks queued behind the other. With one thread in the pool (a one-core affinity
 the kernels run their batch inline and the program finishes. jaxdriver's own programs
 call LAPACK on single matrices only (populations run member by member,
 ``map_population``; the Jacobian's tangents share one primal), so they are not
-affected; vmapping the solvers over parameter sets, as the tests do, is: the reason
-for ``jax<0.10`` in pyproject.toml.
+affected; vmapping the solvers over parameter sets is (the tests, which do, run one
+core per process: tests/conftest.py).
 
     python benchmarks/xla_cpu_deadlock.py             # may hang under jax 0.10
     python benchmarks/xla_cpu_deadlock.py --one-core  # finishes

@@ -1,7 +1,16 @@
-"""Loaded by pytest before any test module: the XLA flags and jaxdriver's CPU set-up (one
-JAX device per core, single-threaded OpenBLAS) must precede JAX's backend start."""
+"""Loaded by pytest before any test module: the CPU affinity, the XLA flags and
+jaxdriver's CPU set-up must precede JAX's backend start."""
 
 import os
+
+# One core per test process (the two xdist workers take one each; pytest_configure
+# below), hence one JAX device and one thread in XLA's CPU pool. jaxlib 0.10's batched LAPACK kernels split
+# their batch over that pool and block a pool thread until it is done: with two
+# threads, two such kernels at once wait for each other for ever
+# (benchmarks/xla_cpu_deadlock.py). The package's programs batch no LAPACK call, but
+# the tests vmap the solvers over samples of the search box; with one thread the
+# kernels run their batch inline. The population split over two devices is tested in
+# a process of its own (test_simulate.py).
 
 # The tests compile far more than they run: XLA's CPU backend without LLVM's
 # optimisations compiles in about half the time, and runs about 2x slower (A7's
@@ -21,7 +30,19 @@ os.environ.setdefault("JAXDRIVER_CACHE_DIR", "")
 
 import jaxdriver  # noqa: E402
 
-jaxdriver.configure_cpu()
+
+def pytest_configure(config):
+    """Before any test module is collected, in each process that runs tests (an xdist
+    worker, whose id is known from here on, or a run without workers): its core, then
+    jaxdriver's CPU set-up (one device, by that affinity). The xdist controller runs no
+    test and keeps every core, for the workers it starts."""
+    worker = getattr(config, "workerinput", {}).get("workerid")
+    if worker is None and (config.getoption("numprocesses", None) or 0):
+        return
+    if hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpus[int((worker or "gw0")[2:]) % len(cpus)]})
+    jaxdriver.configure_cpu()
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -4,7 +4,10 @@ noise, the sequence tools. Continuity, derivatives and infeasible members:
 test_derivatives.py."""
 
 import dataclasses
+import subprocess
+import sys
 import types
+from pathlib import Path
 
 import dense_reference as ref
 import jax
@@ -29,7 +32,6 @@ from jaxdriver.closedloop import _loop, _target_terms, trial_signals
 from jaxdriver.experiment import TABLE5, TRIALS, Experiment, TrialData
 from jaxdriver.lqg import DriverGains
 from jaxdriver.plant import Sizes
-from jaxdriver.population import map_population
 from jaxdriver.sequences import doubling, markov_sequence, series_inverse, series_quotient
 
 N = 1500  # 15 s: long enough for every transient, short enough for the reference
@@ -177,17 +179,36 @@ def test_grouped_experiment_equals_trial_by_trial():
         assert rel(preds[n].delta, np.asarray(one.delta)) < 1e-12, n
 
 
-def test_population_split_over_devices_equals_the_loop():
-    """map_population pads an uneven population over the devices and drops the pad."""
+SPLIT = """
+import sys
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from helpers import TS, predict_jit, random_params, setup
+from jaxdriver.population import map_population
+_, cond, sig, kind = setup("A1", 300)
+out = jax.jit(lambda q: map_population(
+    lambda m: predict_jit(m, cond, sig, kind, TS), q))(random_params(3, seed=2))
+assert len(jax.devices()) == 2
+np.save(sys.argv[2], np.asarray(out.delta))
+"""
+
+
+def test_population_split_over_devices_equals_the_loop(tmp_path):
+    """map_population pads an uneven population over two devices and drops the pad.
+    In a process of its own: the test processes have one device (conftest)."""
+    out = tmp_path / "delta.npy"
+    run = subprocess.run([sys.executable, "-c", SPLIT, str(Path(__file__).parent), str(out)],
+                         capture_output=True, text=True, timeout=600, check=False)
+    assert run.returncode == 0, run.stderr[-3000:]
+    delta = np.load(out)
+    assert delta.shape == (3, 300)
     _, cond, sig, kind = setup("A1", 300)
     pop = random_params(3, seed=2)
-    out = jax.jit(lambda q: map_population(
-        lambda m: predict_jit(m, cond, sig, kind, TS), q))(pop)
-    assert out.delta.shape == (3, 300)
     for i in range(3):
         one = predict_jit(jax.tree.map(lambda x: x[i], pop), cond, sig, kind, TS)
-        assert np.abs(np.asarray(out.delta[i]) - one.delta).max() <= 1e-8 * (
-            np.abs(np.asarray(one.delta)).max())
+        assert np.abs(delta[i] - one.delta).max() <= 1e-8 * np.abs(np.asarray(one.delta)).max()
 
 
 def test_sequence_tools():
