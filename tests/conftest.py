@@ -9,8 +9,9 @@ import os
 # threads, two such kernels at once wait for each other for ever
 # (benchmarks/xla_cpu_deadlock.py). The package's programs batch no LAPACK call, but
 # the tests vmap the solvers over samples of the search box; with one thread the
-# kernels run their batch inline. The population split over two devices is tested in
-# a process of its own (test_simulate.py).
+# kernels run their batch inline (jaxlib 0.9's batched SVD blocks even then: hence
+# jax>=0.10.2). The population split over two devices is tested in a process of its
+# own (test_simulate.py).
 
 # The tests compile far more than they run: XLA's CPU backend without LLVM's
 # optimisations compiles in about half the time, and runs about 2x slower (A7's
