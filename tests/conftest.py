@@ -4,9 +4,9 @@ jaxdriver's CPU set-up must precede JAX's backend start."""
 import os
 
 # One core per test process (the two xdist workers take one each; pytest_configure
-# below), hence one JAX device and one thread in XLA's CPU pool. jaxlib 0.10's batched LAPACK kernels split
-# their batch over that pool and block a pool thread until it is done: with two
-# threads, two such kernels at once wait for each other for ever
+# below), hence one JAX device and one thread in XLA's CPU pool. jaxlib 0.10's batched
+# LAPACK kernels split their batch over that pool and block a pool thread until it is
+# done: with two threads, two such kernels at once wait for each other for ever
 # (benchmarks/xla_cpu_deadlock.py). The package's programs batch no LAPACK call, but
 # the tests vmap the solvers over samples of the search box; with one thread the
 # kernels run their batch inline (jaxlib 0.9's batched SVD blocks even then: hence
