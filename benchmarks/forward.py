@@ -178,7 +178,7 @@ def main():
     jax.block_until_ready(f_b(single, prepared))
     compile_b = time.perf_counter() - t0
     pop = population(pop_size)
-    f_c = jax.jit(lambda q, e: predict_population(q, e))
+    f_c = predict_population  # jitted
     t0 = time.perf_counter()
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0

@@ -82,7 +82,7 @@ def main():
                    "per_member_s": min(x["per_member_s"] for x in runs),
                    "first_call_s": [x["first_call_s"] for x in runs]}
                for p, runs in results.items()}
-    (pa, sa), (pb, sb) = summary.items()
+    sa, sb = summary.values()
     out = {"date": time.strftime("%Y-%m-%d"), "population": args.population,
            "trials": 14, "duration_s": 120.0, "Ts": 0.01, "runs": results,
            "summary": summary, "ratio_per_member_a_over_b":

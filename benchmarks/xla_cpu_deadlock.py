@@ -18,7 +18,10 @@ affected; vmapping the solvers over parameter sets is (the tests, which do, run 
 core per process: tests/conftest.py).
 
     python benchmarks/xla_cpu_deadlock.py             # may hang under jax 0.10
-    python benchmarks/xla_cpu_deadlock.py --one-core  # finishes
+    python benchmarks/xla_cpu_deadlock.py --one-core  # finishes under jax 0.10
+
+(Under jaxlib 0.9 one thread is no way out: its batched SVD blocks on the pool even
+when the pool is its own thread alone; the test suite set up that way hung there.)
 
 Exits 0 when the solve finished within ``--timeout`` seconds, 1 when it hung.
 """

@@ -182,7 +182,8 @@ def test_grouped_experiment_equals_trial_by_trial():
 SPLIT = """
 import sys
 import jax
-jax.config.update("jax_num_cpu_devices", 2)
+import jaxdriver
+jaxdriver.configure_cpu(devices=2)
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 from helpers import TS, predict_jit, random_params, setup
