@@ -11,14 +11,23 @@ with the Table 5 parameters, side by side in one run:
       against the Ts = 0.01 one, per trial (the smallest is reported);
   (f) for reference, (c) again with the arrays sized for a narrower search box
       (``prepare(..., bounds=NARROW)``): the fixed shapes, and so the cost, follow the
-      bounds on the delays and the preview time.
+      bounds on the delays and the preview time;
+  (g) jaxdriver ``prediction_jacobian`` (13 columns: the eleven parameters, q_delta and
+      T_t per vehicle), per member of a population (``jacobian_population``);
+  (c') (c) with the other estimator strategy (``FAST`` against ``LEAN``), the run-time
+      side of the compile-time trade.
+
+Cold compiles: (b), (d) and (g) each in a fresh process without a compilation cache
+(``compile.py``'s child), for the strategy benchmarked; the first calls of (c), (d) and
+(g) in this process are printed as well.
 
 Each timing is the best of three runs, the baseline's as well as jaxdriver's (every
 run of (a), (c) and (d) is in the JSON); the runs of (a), (c) and (d) alternate, so
 that the machine's drift over the minutes of a run (1.5x and more, here) moves all
 three alike.
 Prints a table and writes benchmarks/results/forward.json. ``--quick`` shortens the
-trials and the population for a smoke run.
+trials and the population for a smoke run; ``--strategy`` picks the estimator
+(default: ``prepare``'s); ``--no-cold`` skips the fresh-process compiles.
 
 The baseline runs in a child process with OpenBLAS's default threads (both cores for
 scipy's LAPACK), jaxdriver here with its own settings (single-threaded OpenBLAS, one
@@ -65,7 +74,12 @@ from jaxdriver.experiment import (  # noqa: E402
 )
 from jaxdriver.forcing import generate_forcing  # noqa: E402
 from jaxdriver.metrics import vaf  # noqa: E402
-from jaxdriver.population import map_population, predict_population  # noqa: E402
+from jaxdriver.plant import FAST, LEAN  # noqa: E402
+from jaxdriver.population import (  # noqa: E402
+    jacobian_population,
+    map_population,
+    predict_population,
+)
 from jaxdriver.simulate import params_by_vehicle, predict_experiment, prepare  # noqa: E402
 
 
@@ -162,6 +176,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--population", type=int, default=100)
+    ap.add_argument("--jacobian-population", type=int, default=16)
+    ap.add_argument("--strategy", choices=("fast", "lean"), default=None,
+                    help="estimator strategy (default: prepare's)")
+    ap.add_argument("--no-cold", action="store_true",
+                    help="skip the cold compiles in fresh processes")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/forward.json")
     args = ap.parse_args()
     Ts = 0.01
@@ -171,7 +190,14 @@ def main():
     print(f"14 trials x {duration:g} s at Ts={Ts}; population {pop_size}; "
           f"{jax.device_count()} JAX device(s)", flush=True)
 
-    prepared = prepare(exp)
+    strategies = {"fast": FAST, "lean": LEAN}
+    if args.strategy is None:
+        default = prepare.__kwdefaults__["strategy"]
+        args.strategy = next(k for k, v in strategies.items() if v == default)
+    other = next(k for k in strategies if k != args.strategy)
+    prepared = prepare(exp, strategy=strategies[args.strategy])
+    prep_other = prepare(exp, strategy=strategies[other])
+    print(f"estimator strategy {args.strategy} (c' with {other})", flush=True)
     single = params_by_vehicle(TABLE5, prepared.vehicles)
     f_b = jax.jit(predict_experiment)
     t0 = time.perf_counter()
@@ -182,6 +208,14 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f_c(pop, prepared))
     compile_c = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(f_c(pop, prep_other))
+    compile_c2 = time.perf_counter() - t0
+    jac_size = min(pop_size, args.jacobian_population)
+    pop_g = jax.tree.map(lambda x: x[:jac_size], pop)
+    t0 = time.perf_counter()
+    jax.block_until_ready(jacobian_population(pop_g, prepared))
+    compile_g = time.perf_counter() - t0
 
     weights = {n: jnp.asarray(np.random.default_rng(1).normal(size=t.n_samples))
                for n, t in exp.trials.items()}
@@ -196,14 +230,17 @@ def main():
     jax.block_until_ready(f_d(pop))
     compile_d = time.perf_counter() - t0
 
-    # (a), (c) and (d), alternated run by run.
-    runs_a, runs_c, runs_d = [], [], []
+    # (a), (c), (c'), (d) and (g), alternated run by run.
+    runs_a, runs_c, runs_c2, runs_d, runs_g = [], [], [], [], []
     for _ in range(REPEAT):
         seconds, ref_delta = baseline_in_child(exp)
         runs_a.append(seconds)
         runs_c.append(timed(lambda: f_c(pop, prepared), repeat=1)[0])
+        runs_c2.append(timed(lambda: f_c(pop, prep_other), repeat=1)[0])
         runs_d.append(timed(lambda: f_d(pop), repeat=1)[0])
-    t_a, t_c, t_d = min(runs_a), min(runs_c), min(runs_d)
+        runs_g.append(timed(lambda: jacobian_population(pop_g, prepared), repeat=1)[0])
+    t_a, t_c, t_c2, t_d = min(runs_a), min(runs_c), min(runs_c2), min(runs_d)
+    g_member = min(runs_g) / jac_size
     print(f"(a) scipy baseline: {t_a:.2f} s (best of {_runs(runs_a)})", flush=True)
 
     t_b, out_b, _ = timed(lambda: f_b(single, prepared))
@@ -214,8 +251,13 @@ def main():
 
     print(f"(c) population: {t_c:.2f} s total (best of {_runs(runs_c)}), "
           f"{t_c / pop_size * 1e3:.1f} ms per member", flush=True)
+    print(f"(c') population, {other}: {t_c2:.2f} s total (best of {_runs(runs_c2)}), "
+          f"{t_c2 / pop_size * 1e3:.1f} ms per member", flush=True)
     print(f"(d) value_and_grad: {t_d:.2f} s total (best of {_runs(runs_d)}), "
           f"{t_d / pop_size * 1e3:.1f} ms per member", flush=True)
+    print(f"(g) Jacobian: {g_member * jac_size:.2f} s for {jac_size} (best of "
+          f"{_runs(runs_g)}), {g_member * 1e3:.1f} ms per member, "
+          f"{g_member / (t_c / pop_size):.1f}x (c)", flush=True)
 
     # (f) the population with shapes sized for a narrower search box.
     prep_f = prepare(exp, bounds=NARROW)
@@ -248,12 +290,23 @@ def main():
         print(f"(e) Ts={Ts_c}: one set {t_e:.3f} s ({t_a / t_e:.1f}x the baseline); VAF vs "
               f"Ts=0.01 >= {vafs[worst]:.2f} % (worst {worst})", flush=True)
 
+    # Cold compiles, each program in a fresh process without a compilation cache.
+    cold = {}
+    if not args.no_cold:
+        from compile import measure
+        for program in ("b", "d", "g"):
+            r = measure(program, args.strategy, duration)
+            cold[program] = r["compile_s"]
+            print(f"({program}) cold compile, fresh process: {r['compile_s']:.1f} s",
+                  flush=True)
+
     result = {
         "config": {"Ts": Ts, "duration_s": duration, "trials": 14, "population": pop_size,
+                   "jacobian_population": jac_size, "strategy": args.strategy,
                    "devices": jax.device_count(),
                    "baseline_openblas_threads": _USER_OPENBLAS or os.cpu_count(),
                    "machine": platform.processor() or platform.machine(),
-                   "jax": jax.__version__},
+                   "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")},
         "repeat": REPEAT,
         "a_c_d_alternated": True,
         "a_scipy_baseline_s": t_a,
@@ -265,10 +318,18 @@ def main():
         "c_per_member_s": t_c / pop_size,
         "c_runs_s": runs_c,
         "c_compile_s": compile_c,
+        "c_other_strategy": {"strategy": other, "total_s": t_c2, "per_member_s": t_c2 / pop_size,
+                             "runs_s": runs_c2, "first_call_s": compile_c2,
+                             "ratio_a_over_c": t_a / (t_c2 / pop_size)},
         "d_value_and_grad_total_s": t_d,
         "d_per_member_s": t_d / pop_size,
         "d_runs_s": runs_d,
         "d_compile_s": compile_d,
+        "g_jacobian_per_member_s": g_member,
+        "g_runs_s": runs_g,
+        "g_first_call_s": compile_g,
+        "ratio_g_over_c": g_member / (t_c / pop_size),
+        "cold_compile_s": cold,
         "ratio_a_over_b": t_a / t_b,
         "ratio_a_over_c": t_a / (t_c / pop_size),
         "ratio_d_over_c": t_d / t_c,
@@ -282,9 +343,13 @@ def main():
     print(f"{'':32s}{'seconds':>10s}{'a / x':>10s}")
     for label, t in (("(a) scipy baseline", t_a), ("(b) jaxdriver, one set", t_b),
                      ("(c) population, per member", t_c / pop_size),
-                     ("(d) value_and_grad, per member", t_d / pop_size)):
+                     (f"(c') population, {other}", t_c2 / pop_size),
+                     ("(d) value_and_grad, per member", t_d / pop_size),
+                     ("(g) Jacobian, per member", g_member)):
         print(f"{label:32s}{t:10.3f}{t_a / t:10.1f}")
-    print(f"(d) / (c) = {t_d / t_c:.2f}")
+    print(f"(d) / (c) = {t_d / t_c:.2f}; (g) / (c) = {g_member / (t_c / pop_size):.2f}")
+    if cold:
+        print("cold compiles: " + ", ".join(f"({k}) {v:.1f} s" for k, v in cold.items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

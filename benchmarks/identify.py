@@ -1,7 +1,8 @@
 """Identification benchmark (issue 35): wall time of ``jaxdriver identify`` for one
-synthetic driver in a fresh process (compiling: the command keeps no compiled programs
-on disk), with the seconds per step and the recovery of the true parameters; and the
-re-identification (``--start`` within 20 % of the truth, ``--refine-only``).
+synthetic driver in a fresh process, cold (a new compilation-cache folder) and warm
+(the same command again, its programs loaded from that folder), with the seconds per
+step and the recovery of the true parameters; and the re-identification, warm
+(``--start`` within 20 % of the truth, ``--refine-only``).
 
     python benchmarks/identify.py [--driver 2] [--duration 120] [--trials A1,...]
                                   [--population 16] [--generations 40] [--seed 0]
@@ -81,9 +82,9 @@ def main():
                          "machine": platform.processor() or platform.machine(),
                          "cpus": os.cpu_count(), "jax": jax.__version__,
                          "date": time.strftime("%Y-%m-%d")}}
-    # "warm" would load the programs from the on-disk cache, which identify turns off
-    # (a cached 14-trial residual program crashed XLA): one run, compiling.
-    for label in ("cold",):
+    # cold: a fresh cache folder (everything compiles); warm: the same command again,
+    # the programs loaded from that folder (tracing and lowering still run).
+    for label in ("cold", "warm"):
         out = work / f"id_{label}"
         seconds = run(ident + ["--out", out], env)
         res = json.loads((out / exp.name / "results.json").read_text())
@@ -92,8 +93,10 @@ def main():
                                        "refinement": s["refinement"],
                                        "search": s.get("search")}
                                    for k, s in res["steps"].items()},
-                         "separate_s": sum(s["seconds"] for s in res["separate"].values())}
+                         "separate_s": sum(s["seconds"] for s in res["separate"].values()),
+                         "params": res["params"]}
         print(f"{label}: {seconds:.0f} s", flush=True)
+    result["warm_equals_cold"] = result["warm"]["params"] == result["cold"]["params"]
     vehicles = sorted({"fast", "slow"})
     result["recovery"] = relative_errors(res["params"], truth, vehicles)
     result["vaf"] = res["vaf"]
@@ -105,8 +108,13 @@ def main():
     (work / "start.json").write_text(json.dumps(start))
     seconds = run(ident + ["--out", work / "re", "--start", work / "start.json",
                            "--refine-only"], env)
-    result["reidentify_s"] = seconds
-    print(f"re-identification (refine only, compiling): {seconds:.0f} s")
+    res = json.loads((work / "re" / exp.name / "results.json").read_text())
+    result["reidentify_warm"] = {
+        "wall_s": seconds, "single_set_s": sum(s["seconds"] for s in res["steps"].values()),
+        "separate_s": sum(s["seconds"] for s in res["separate"].values()),
+        "recovery": relative_errors(res["params"], truth, vehicles)}
+    print(f"re-identification (refine only, warm): {seconds:.0f} s, single set "
+          f"{result['reidentify_warm']['single_set_s']:.0f} s", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")

@@ -321,19 +321,8 @@ def _identify_one(driver: str, exp: Experiment, exp_dir, bj_dir, args, start, op
     return result
 
 
-def _without_disk_cache() -> None:
-    """Loaded from the on-disk cache, the 14-trial residual program crashed XLA
-    (SIGSEGV, jax 0.9.2; docs/performance.md): the identification compiles afresh each
-    run. Before the process's first compile: JAX decides on the cache only once."""
-    import jax
-
-    jax.config.update("jax_enable_compilation_cache", False)
-
-
 def cmd_identify(args) -> None:
     from jaxdriver.procedure import Options
-
-    _without_disk_cache()
 
     exps = {}
     for d in args.exp_dirs:
@@ -404,7 +393,6 @@ def cmd_demo(args) -> None:
     against the truth; draw the figures and write the report."""
     from jaxdriver.report import load_results, mean_vaf, parameter_rows, write_report
 
-    _without_disk_cache()
     sizes = DEMO_QUICK if args.quick else DEMO_FULL
     pick = lambda k: sizes[k] if getattr(args, k) is None else getattr(args, k)
     out = Path(args.out)

@@ -98,30 +98,37 @@ class Objective(eqx.Module):
         return dataclasses.replace(self, weights=w)
 
     def _filter(self, name, x):
-        """The weighting applied along axis 0 of ``x`` (``(N,)`` or ``(N, p)``)."""
+        """The weighting applied along axis 0 of ``x`` (``(N,)`` or ``(N, p)``), over
+        the trial's window; zeros for a trial that does not count (its transforms
+        skipped by a ``cond``)."""
         n = x.shape[0]
+        start, stop = self.windows[name]
         spectrum = self.spectra[name]
         L = 2 * (spectrum.shape[0] - 1)
-        X = jnp.fft.rfft(x, L, axis=0)
-        return jnp.fft.irfft(X * spectrum.reshape((-1,) + (1,) * (x.ndim - 1)), L, axis=0)[:n]
+
+        def weigh(x):
+            X = jnp.fft.rfft(x, L, axis=0)
+            y = jnp.fft.irfft(X * spectrum.reshape((-1,) + (1,) * (x.ndim - 1)), L, axis=0)
+            return y[:n][start:stop]
+
+        skip = lambda x: jnp.zeros((stop - start,) + x.shape[1:], x.dtype)
+        return jax.lax.cond(self.weights[name] > 0, weigh, skip, x)
 
     def errors(self, deltas: dict) -> dict:
         """``eps = W (delta_sim - delta_exp)`` over each trial's window (eq. 13):
-        ``deltas[name]`` shaped ``(N,)`` -> ``(n_window,)``."""
+        ``deltas[name]`` shaped ``(N,)`` -> ``(n_window,)``; zeros for a trial that
+        does not count."""
         out = {}
         for name in self.names:
             start, stop = self.windows[name]
-            out[name] = (self._filter(name, deltas[name]) - self.weighted[name])[start:stop]
+            out[name] = jnp.where(self.weights[name] > 0, self._filter(name, deltas[name])
+                                  - self.weighted[name][start:stop], 0.0)
         return out
 
     def error_jacobians(self, jacobians: dict) -> dict:
         """``d eps / d theta = W d delta_sim / d theta`` over each window:
-        ``(N, p)`` -> ``(n_window, p)``."""
-        out = {}
-        for name in self.names:
-            start, stop = self.windows[name]
-            out[name] = self._filter(name, jacobians[name])[start:stop]
-        return out
+        ``(N, p)`` -> ``(n_window, p)``; zeros for a trial that does not count."""
+        return {name: self._filter(name, jacobians[name]) for name in self.names}
 
     def active(self) -> dict:
         """The trials that count (weight > 0): the others skip their estimator."""
@@ -144,8 +151,7 @@ class Objective(eqx.Module):
         never NaN)."""
         preds = predict_experiment(params, self.prepared, self.active())
         eps = self.errors({k: p.delta for k, p in preds.items()})
-        c = sum(self.weights[n] * jnp.mean(jnp.where(self.weights[n] > 0, eps[n], 0.0) ** 2)
-                for n in self.names)
+        c = sum(self.weights[n] * jnp.mean(eps[n] ** 2) for n in self.names)
         ok = self._ok(preds) & jnp.isfinite(c)
         return jnp.where(ok, c, FAILED_COST_FACTOR * self.reference_cost()), ok
 
@@ -340,11 +346,9 @@ def population_residuals(params: dict[str, DriverParams], objective: Objective):
         eps = objective.errors({k: p.delta for k, p in pred.items()})
         Jeps = objective.error_jacobians(jac)
         w = {k: jnp.sqrt(objective.weights[k] / eps[k].shape[0]) for k in objective.names}
-        # A trial that does not count adds zero rows, whatever its prediction.
-        counts = {k: objective.weights[k] > 0 for k in objective.names}
-        r = jnp.concatenate([jnp.where(counts[k], eps[k], 0.0) * w[k] for k in objective.names])
-        J = jnp.concatenate([jnp.where(counts[k], Jeps[k], 0.0) * w[k]
-                             for k in objective.names])
+        # A trial that does not count adds zero rows (``errors``), whatever its prediction.
+        r = jnp.concatenate([eps[k] * w[k] for k in objective.names])
+        J = jnp.concatenate([Jeps[k] * w[k] for k in objective.names])
         ok = objective._ok(pred) & jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(J))
         return jnp.where(ok, r, 0.0), jnp.where(ok, J, 0.0), ok
 

@@ -35,7 +35,7 @@ from jaxdriver.experiment import (
     params_for_vehicle,
 )
 from jaxdriver.forcing import generate_forcing
-from jaxdriver.plant import FAST, Conditions, Strategy, TrialKind
+from jaxdriver.plant import LEAN, Conditions, Strategy, TrialKind
 
 # ---------------------------------------------------------------------------
 # Whole experiments: trials of one kind are stacked; their estimators run one after the
@@ -70,12 +70,13 @@ class PreparedExperiment(eqx.Module):
 
 
 def prepare(experiment: Experiment, *, bounds: dict | None = None,
-            strategy: Strategy = FAST) -> PreparedExperiment:
+            strategy: Strategy = LEAN) -> PreparedExperiment:
     """Group an experiment's trials by static structure; sizes come from ``bounds``
     (default: the identification search box), so one compiled prediction serves every
     parameter set inside them. ``strategy`` trades the estimator's run time against its
-    compile time (``plant.Strategy``: ``FAST``, the default, or ``LEAN``); the results
-    are the same to rounding."""
+    compile time (``plant.Strategy``): ``LEAN``, the default, compiles in less than
+    half the time; ``FAST`` runs up to ~1.6x faster, for long runs (the
+    identification's default). The results are the same to rounding."""
     Ts = experiment.Ts
     buckets: dict = {}
     for name, trial in experiment.trials.items():
@@ -106,8 +107,8 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
     Compiled once per ``prepared``'s structure (its arrays are arguments, not
     constants). Pure in ``params``: vmap (over a population axis of the fields), grad
     and jvp apply. ``active`` (trial name -> bool, data): a trial marked False skips
-    its estimator (a ``cond``; under vmap over members both branches run) and comes
-    back with ``ok = False`` and meaningless values; default every trial.
+    its estimator and closed loop (a ``cond``; under vmap over members both branches
+    run) and comes back as zeros with ``ok = False``; default every trial.
     """
     Ts = prepared.Ts
     out = {}
@@ -122,22 +123,22 @@ def predict_experiment(params: dict[str, DriverParams], prepared: PreparedExperi
                                                       N, L, Ts)
         p = jax.tree.map(lambda *a: jnp.stack(a), *(params[v] for v in g.vehicles))
         h = jnp.stack([responses[v, N, L] for v in g.vehicles])
+        loop = functools.partial(closed_loop, kind=g.kind, Ts=Ts)
         if active is None:
             est = jax.lax.map(lambda a, kind=g.kind: estimator(*a, kind, Ts),
                               (p, g.cond, g.sig))
-        else:  # the cond about doubles the compile: only where trials are left out
+            pred = jax.vmap(loop)(g.sig, h_spectra=h, est=est)
+        else:  # the conds about double the compile: only where trials are left out
             on = jnp.stack([jnp.asarray(active[n], bool) for n in g.names])
 
-            def estimate(a, kind=g.kind):
-                p_i, c_i, s_i, on_i = a
-                run = lambda: estimator(p_i, c_i, s_i, kind, Ts)
+            def predict_one(a, kind=g.kind):
+                p_i, c_i, s_i, h_i, on_i = a
+                run = lambda: loop(s_i, h_spectra=h_i, est=estimator(p_i, c_i, s_i, kind, Ts))
                 skip = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
                                             jax.eval_shape(run))
                 return jax.lax.cond(on_i, run, skip)
 
-            est = jax.lax.map(estimate, (p, g.cond, g.sig, on))
-        pred = jax.vmap(functools.partial(closed_loop, kind=g.kind, Ts=Ts))(
-            g.sig, h_spectra=h, est=est)
+            pred = jax.lax.map(predict_one, (p, g.cond, g.sig, h, on))
         for i, name in enumerate(g.names):
             out[name] = jax.tree.map(operator.itemgetter(i), pred)
     return out

@@ -13,6 +13,7 @@ import scipy.signal
 
 from jaxdriver import identify
 from jaxdriver.experiment import PARAM_NAMES, TABLE5, TRIALS
+from jaxdriver.plant import FAST
 from jaxdriver.population import predict_population
 from jaxdriver.simulate import (
     generate_experiment,
@@ -32,7 +33,8 @@ def setup():
     # A stable, non-trivial noise model for each trial: the weighting is D/C times the
     # low-pass.
     models = {"A3": _Poly([1.0, -0.6], [1.0, 0.3]), "A10": _Poly([1.0, -1.2, 0.5], [1.0, -0.2])}
-    obj = identify.make_objective(exp, models, window=WINDOW)
+    # FAST, the identification's default (test_derivatives.py checks LEAN).
+    obj = identify.make_objective(exp, models, window=WINDOW, strategy=FAST)
     base = params_by_vehicle(TABLE5, obj.prepared.vehicles)
     space = identify.SearchSpace.of(FREE, obj.prepared.vehicles)
     return exp, models, obj, base, space
@@ -96,7 +98,9 @@ def test_trial_weights(setup):
     np.testing.assert_allclose(cost[0], ref, rtol=1e-10)
     n3 = obj.windows["A3"][1] - obj.windows["A3"][0]
     assert np.all(r[0, n3:] == 0) and np.all(r[0, :n3] != 0)
-    # A10 no longer counts and skips its estimator; A3's prediction is unchanged.
+    # A10 no longer counts and skips its estimator and closed loop (zeros); A3's
+    # prediction is unchanged.
+    assert np.all(np.asarray(deltas["A10"]) == 0)
     _, _, _, every = identify.population_residuals(params, obj)
     np.testing.assert_allclose(deltas["A3"], every["A3"], rtol=0, atol=1e-15)
     assert np.abs(np.asarray(every["A10"] - deltas["A10"])).max() > 0
