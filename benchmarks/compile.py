@@ -7,6 +7,9 @@ parameters.
 
     python benchmarks/compile.py [--quick] [--programs b,g,d] [--strategies fast,lean]
 
+A strategy is ``fast``, ``lean`` or ``cNrMlK``: N core registers, M response
+registers, a short lag line of K slots (0: none), e.g. ``c8r1l0``.
+
 Writes benchmarks/results/compile.json.
 """
 
@@ -32,7 +35,13 @@ import jaxdriver as jd
 program, strategy, duration = sys.argv[1], sys.argv[2], float(sys.argv[3])
 exp = experiment(duration, 0.01)
 trials, n = exp.trials, round(duration / 0.01)
-prepared = jd.prepare(exp, strategy=getattr(jd, strategy.upper()))
+if strategy in ("fast", "lean"):
+    chosen = getattr(jd, strategy.upper())
+else:  # "c8r1l0": 8 core registers, 1 response register, no short lag line ("l8": one of 8)
+    import re
+    c, r, l = re.fullmatch(r"c(\d+)r(\d+)l(\d+)", strategy).groups()
+    chosen = jd.Strategy(int(c), int(r), (int(l),) if int(l) else ())
+prepared = jd.prepare(exp, strategy=chosen)
 params = jd.simulate.params_by_vehicle(jd.TABLE5, prepared.vehicles)
 if program == "b":
     fn = lambda: jd.predict_experiment(params, prepared)

@@ -6,6 +6,7 @@ step and the recovery of the true parameters; and the re-identification, warm
 
     python benchmarks/identify.py [--driver 2] [--duration 120] [--trials A1,...]
                                   [--population 16] [--generations 40] [--seed 0]
+                                  [--paper-budget]
 
 Writes benchmarks/results/identify.json. The experiment is ``jaxdriver generate
 --driver N`` (driver noise on) at Ts = 0.01.
@@ -60,6 +61,10 @@ def main():
     ap.add_argument("--generations", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/identify.json")
+    ap.add_argument("--paper-budget", action="store_true",
+                    help="only the same identification with the paper's GA budget "
+                         "(population 100, 100 generations), added to --out beside the "
+                         "default run's entries, which it keeps")
     args = ap.parse_args()
     import jax
 
@@ -78,10 +83,31 @@ def main():
     run(["bj", exp, "--out", work / "bj"], env)
     ident = ["identify", exp, "--bj", work / "bj", "--population", args.population,
              "--generations", args.generations, "--seed", args.seed]
-    result = {"config": {**vars(args), "out": str(args.out), "Ts": 0.01,
-                         "machine": platform.processor() or platform.machine(),
-                         "cpus": os.cpu_count(), "jax": jax.__version__,
-                         "date": time.strftime("%Y-%m-%d")}}
+    config = {**vars(args), "out": str(args.out), "Ts": 0.01,
+              "machine": platform.processor() or platform.machine(),
+              "cpus": os.cpu_count(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")}
+    vehicles = sorted({"fast", "slow"})
+    if args.paper_budget:
+        result = json.loads(args.out.read_text())
+        ident[ident.index("--population") + 1] = 100
+        ident[ident.index("--generations") + 1] = 100
+        out = work / "id_paper"
+        seconds = run(ident + ["--out", out], env)
+        res = json.loads((out / exp.name / "results.json").read_text())
+        result["paper_budget"] = {
+            "config": {**config, "population": 100, "generations": 100}, "wall_s": seconds,
+            "steps": {k: {"seconds": s["seconds"], "cost": s["cost"]}
+                      for k, s in res["steps"].items()},
+            "default_steps": {k: {"seconds": s["seconds"], "cost": s["cost"]}
+                              for k, s in result["cold"]["steps"].items()},
+            "recovery": relative_errors(res["params"], truth, vehicles), "vaf": res["vaf"]}
+        args.out.write_text(json.dumps(result, indent=1))
+        for k, s in result["paper_budget"]["steps"].items():
+            print(f"step {k}: cost {s['cost']:.4e} (default budget "
+                  f"{result['cold']['steps'][k]['cost']:.4e})")
+        print(f"wrote {args.out}")
+        return
+    result = {"config": config}
     # cold: a fresh cache folder (everything compiles); warm: the same command again,
     # the programs loaded from that folder (tracing and lowering still run).
     for label in ("cold", "warm"):
@@ -97,7 +123,6 @@ def main():
                          "params": res["params"]}
         print(f"{label}: {seconds:.0f} s", flush=True)
     result["warm_equals_cold"] = result["warm"]["params"] == result["cold"]["params"]
-    vehicles = sorted({"fast", "slow"})
     result["recovery"] = relative_errors(res["params"], truth, vehicles)
     result["vaf"] = res["vaf"]
     result["noise_ratio"] = res["noise_ratio"]
