@@ -53,14 +53,3 @@ def _fresh_compilation_caches():
     per process (vm.max_map_count, 65530 here; XLA's compiler then crashed)."""
     yield
     jax.clear_caches()
-
-
-# The longest files first: xdist hands out whole files (--dist loadfile) in collection
-# order, so the two workers then finish together instead of one running test_simulate
-# (~5 minutes) alone at the end.
-LONGEST_FIRST = ("test_simulate.py", "test_derivatives.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
