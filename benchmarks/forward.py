@@ -74,7 +74,7 @@ from jaxdriver.experiment import (  # noqa: E402
 )
 from jaxdriver.forcing import generate_forcing  # noqa: E402
 from jaxdriver.metrics import vaf  # noqa: E402
-from jaxdriver.plant import FAST, LEAN  # noqa: E402
+from jaxdriver.cli import STRATEGIES  # noqa: E402
 from jaxdriver.population import (  # noqa: E402
     jacobian_population,
     map_population,
@@ -190,13 +190,12 @@ def main():
     print(f"14 trials x {duration:g} s at Ts={Ts}; population {pop_size}; "
           f"{jax.device_count()} JAX device(s)", flush=True)
 
-    strategies = {"fast": FAST, "lean": LEAN}
     if args.strategy is None:
         default = prepare.__kwdefaults__["strategy"]
-        args.strategy = next(k for k, v in strategies.items() if v == default)
-    other = next(k for k in strategies if k != args.strategy)
-    prepared = prepare(exp, strategy=strategies[args.strategy])
-    prep_other = prepare(exp, strategy=strategies[other])
+        args.strategy = next(k for k, v in STRATEGIES.items() if v == default)
+    other = next(k for k in STRATEGIES if k != args.strategy)
+    prepared = prepare(exp, strategy=STRATEGIES[args.strategy])
+    prep_other = prepare(exp, strategy=STRATEGIES[other])
     print(f"estimator strategy {args.strategy} (c' with {other})", flush=True)
     single = params_by_vehicle(TABLE5, prepared.vehicles)
     f_b = jax.jit(predict_experiment)

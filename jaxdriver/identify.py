@@ -131,7 +131,8 @@ class Objective(eqx.Module):
         return {name: self._filter(name, jacobians[name]) for name in self.names}
 
     def active(self) -> dict:
-        """The trials that count (weight > 0): the others skip their estimator."""
+        """The trials that count (weight > 0): the others skip their estimator, closed
+        loop and weighting."""
         return {n: self.weights[n] > 0 for n in self.names}
 
     def _ok(self, preds):
