@@ -78,7 +78,9 @@ def test_cost_residuals_and_jacobian(setup):
     assert np.all(ok)
     r, J, ok_r, _ = identify.population_residuals(space.params(U[:2], base), obj)
     assert np.all(ok_r)
-    np.testing.assert_allclose(costs[:2], jnp.sum(r**2, axis=1), rtol=1e-12)
+    # At the truth both are rounding noise (~1e-30): the bound is relative to a cost's scale.
+    np.testing.assert_allclose(costs[:2], jnp.sum(r**2, axis=1), rtol=1e-12,
+                               atol=1e-12 * costs[1])
     assert costs[0] < 1e-20 * costs[1]
     fd = (costs[2:6] - costs[6:10]) / (2 * h)
     J_u = np.asarray(J[1])[:, space.jacobian_columns(base)] * space.scale(u)
