@@ -19,25 +19,24 @@ import sys
 # optimisations compiles in about half the time, and runs about 2x slower (A7's
 # prediction: 22 s against 48 s to compile, 0.2 s against 0.1 s to run; a gradient
 # 79 s against 158 s). Its elemental emitters instead of the MLIR fusion emitters then
-# take another 1.3-1.8x off a compile on one core (docs/performance.md). The HLO passes
+# take another 1.3-2.4x off a compile on one core (docs/performance.md). The HLO passes
 # are the same and the results agree to rounding. A setting of the caller's own
 # XLA_FLAGS takes precedence; the emitter flag is tried in a child process first, as an
 # XLA that does not know a flag stops at its start. Set once, in the first process
 # (the xdist workers inherit the environment).
-_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
-
-
 def _xla_starts_with(flags: str) -> bool:
     child = [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"]
     env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
-    return subprocess.run(child, env=env, capture_output=True).returncode == 0
+    return subprocess.run(child, env=env, capture_output=True, check=False).returncode == 0
 
 
-for _flag in _FLAGS:
-    _flags = os.environ.get("XLA_FLAGS", "")
-    if _flag[2:].split("=")[0] not in _flags and (
-            _flag == _FLAGS[0] or _xla_starts_with(f"{_flags} {_flag}".strip())):
-        os.environ["XLA_FLAGS"] = f"{_flags} {_flag}".strip()
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    _flags += " --xla_backend_optimization_level=0"
+_EMITTERS = " --xla_cpu_use_fusion_emitters=false"
+if "xla_cpu_use_fusion_emitters" not in _flags and _xla_starts_with(_flags + _EMITTERS):
+    _flags += _EMITTERS
+os.environ["XLA_FLAGS"] = _flags.strip()
 
 import jax
 import pytest
