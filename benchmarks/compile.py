@@ -35,8 +35,9 @@ import jaxdriver as jd
 program, strategy, duration = sys.argv[1], sys.argv[2], float(sys.argv[3])
 exp = experiment(duration, 0.01)
 trials, n = exp.trials, round(duration / 0.01)
-if strategy in ("fast", "lean"):
-    chosen = getattr(jd, strategy.upper())
+from jaxdriver.cli import STRATEGIES
+if strategy in STRATEGIES:
+    chosen = STRATEGIES[strategy]
 else:  # "c8r1l0": 8 core registers, 1 response register, no short lag line ("l8": one of 8)
     import re
     c, r, l = re.fullmatch(r"c(\d+)r(\d+)l(\d+)", strategy).groups()

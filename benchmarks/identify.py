@@ -86,7 +86,7 @@ def main():
     config = {**vars(args), "out": str(args.out), "Ts": 0.01,
               "machine": platform.processor() or platform.machine(),
               "cpus": os.cpu_count(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")}
-    vehicles = sorted({"fast", "slow"})
+    vehicles = ("fast", "slow")
     if args.paper_budget:
         result = json.loads(args.out.read_text())
         ident[ident.index("--population") + 1] = 100
@@ -102,9 +102,10 @@ def main():
                               for k, s in result["cold"]["steps"].items()},
             "recovery": relative_errors(res["params"], truth, vehicles), "vaf": res["vaf"]}
         args.out.write_text(json.dumps(result, indent=1))
-        for k, s in result["paper_budget"]["steps"].items():
+        paper = result["paper_budget"]
+        for k, s in paper["steps"].items():
             print(f"step {k}: cost {s['cost']:.4e} (default budget "
-                  f"{result['cold']['steps'][k]['cost']:.4e})")
+                  f"{paper['default_steps'][k]['cost']:.4e})")
         print(f"wrote {args.out}")
         return
     result = {"config": config}
