@@ -12,7 +12,15 @@ error the refinement reports, and the single (and separate) sets' VAF as a fract
 the Box-Jenkins bound on both windows (the mean over trials of the per-trial ratio).
 Only parameters that some step freed are summarised.
 
+``--mirrored-seeds`` also runs those seeds with their driver noise negated (the model
+is linear, so that steering is ``2 delta_clean - delta``; Gaussian noise makes ``e``
+and ``-e`` equally likely). Each pair's mean error cancels the noise's first-order
+term, so the mean over pairs estimates the estimator's bias with far less spread than
+independent realisations do (``antithetic`` in the results, beside a summary over every
+realisation).
+
     python benchmarks/recovery.py [--drivers 2,4] [--seeds 0,1,2,3,4]
+                                  [--mirrored-seeds 0,1,2,3,4]
                                   [--separate-seeds 0] [--population 16]
                                   [--generations 40] [--Ts 0.01] [--duration 120]
                                   [--trials A1,...] [--work DIR] [--out FILE]
@@ -25,6 +33,7 @@ a rerun with the same settings, so an interrupted benchmark continues. Writes ``
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import sys
@@ -55,8 +64,17 @@ def vaf_ratios(vaf: dict) -> dict[str, float]:
     return out
 
 
+def mirrored(noisy, clean):
+    """The experiment ``noisy`` with its driver noise negated: ``2 clean - noisy`` (the
+    model is linear, so this is the steering the opposite noise draw gives)."""
+    out = copy.deepcopy(noisy)
+    for name, t in out.trials.items():
+        t.delta = 2.0 * clean.trials[name].delta - noisy.trials[name].delta
+    return out
+
+
 def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
-                    duration=120.0, trials=None) -> dict:
+                    duration=120.0, trials=None, mirror=False) -> dict:
     import jax
 
     from jaxdriver.cli import _fit_bj, _vaf_table
@@ -68,6 +86,9 @@ def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
     truth = SYNTHETIC_DRIVERS[driver - 1]
     t0 = time.perf_counter()
     exp = generate_experiment(truth, trials=trials, seed=seed, duration=duration, Ts=Ts)
+    if mirror:
+        exp = mirrored(exp, generate_experiment(truth, trials=trials, seed=seed,
+                                                duration=duration, Ts=Ts, noise=False))
     t_gen = time.perf_counter() - t0
     models, _, _ = _fit_bj(exp, f"driver{driver} seed {seed}")
     t_bj = time.perf_counter() - t0 - t_gen
@@ -75,7 +96,7 @@ def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
         exp, models, TABLE5, key=jax.random.PRNGKey(seed), options=options,
         separate=separate, log=lambda msg: print(f"  [{driver}/{seed}] {msg}", flush=True))
     vaf = _vaf_table(exp, preds["single"], preds["separate"], models)
-    return {"driver": driver, "seed": seed, "truth": dict(parameter_rows(truth)),
+    return {"driver": driver, "seed": seed, "mirror": mirror, "truth": dict(parameter_rows(truth)),
             "found": dict(parameter_rows(result["params"])),
             "standard_errors": standard_errors(result),
             "noise_ratio": result["noise_ratio"], "vaf": vaf, "vaf_ratio": vaf_ratios(vaf),
@@ -115,6 +136,36 @@ def summarise(runs: list[dict]) -> dict:
     return out
 
 
+def antithetic(runs: list[dict]) -> dict:
+    """Per driver and label, from the seeds run with both signs of their noise: the
+    mean over seeds of ``(err(e) + err(-e)) / 2`` and its standard error. The driver
+    noise is Gaussian, so ``e`` and ``-e`` are equally likely and this mean estimates
+    the estimator's bias without the noise's first-order term, which the pair cancels."""
+    out = {}
+    for driver in sorted({r["driver"] for r in runs}):
+        by_seed = {}
+        for r in runs:
+            if r["driver"] == driver:
+                by_seed.setdefault(r["seed"], {})[bool(r.get("mirror"))] = r
+        pairs = [p for p in by_seed.values() if len(p) == 2]
+        if not pairs:
+            continue
+        rows = {}
+        for label, true in pairs[0][False]["truth"].items():
+            if label not in pairs[0][False]["standard_errors"]:
+                continue
+            seconds = label.split(" ")[0] in DELAYS
+            err = np.array([[(p[m]["found"][label] - true) / (1.0 if seconds else true)
+                             for m in (False, True)] for p in pairs])
+            mean = err.mean(axis=1)
+            rows[label] = {"bias": float(mean.mean()), "pairs": len(pairs),
+                           "standard_error": float(mean.std(ddof=1) / np.sqrt(len(pairs)))
+                           if len(pairs) > 1 else None,
+                           "unit": "s" if seconds else "relative"}
+        out[f"driver{driver}"] = rows
+    return out
+
+
 def markdown(summary: dict) -> str:
     """The summary as a markdown table: per parameter and driver the truth, the median
     error, the spread over the realisations against the median standard error."""
@@ -142,6 +193,8 @@ def main():
     ap.add_argument("--drivers", type=_ints, default=[2, 4])
     ap.add_argument("--seeds", type=_ints, default=[0, 1, 2, 3, 4])
     ap.add_argument("--separate-seeds", type=_ints, default=[0])
+    ap.add_argument("--mirrored-seeds", type=_ints, default=[],
+                    help="seeds also run with their driver noise negated")
     ap.add_argument("--population", type=int, default=16)
     ap.add_argument("--generations", type=int, default=40)
     ap.add_argument("--Ts", type=float, default=0.01)
@@ -161,20 +214,23 @@ def main():
     args.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     runs = []
+    cases = [(s, False) for s in args.seeds] + [(s, True) for s in args.mirrored_seeds]
     for driver in args.drivers:
-        for seed in args.seeds:
+        for seed, mirror in cases:
             settings = {"Ts": args.Ts, "duration": args.duration, "trials": trials,
                         "population": args.population, "generations": args.generations,
-                        "separate": seed in args.separate_seeds}
-            path = args.work / f"driver{driver}_seed{seed}.json"
+                        "separate": seed in args.separate_seeds and not mirror}
+            name = f"driver{driver}_seed{seed}" + ("_mirror" if mirror else "")
+            path = args.work / f"{name}.json"
             if path.exists():
                 saved = json.loads(path.read_text())
                 if saved.get("settings") == settings:
                     runs.append(saved)
                     continue
-            print(f"driver {driver}, seed {seed} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(f"{name} ({time.perf_counter() - t0:.0f} s)", flush=True)
             run = one_realisation(driver, seed, settings["separate"], options,
-                                  Ts=args.Ts, duration=args.duration, trials=trials)
+                                  Ts=args.Ts, duration=args.duration, trials=trials,
+                                  mirror=mirror)
             run["settings"] = settings
             path.write_text(json.dumps(run, indent=1))
             runs.append(run)
@@ -184,9 +240,20 @@ def main():
                          "Ts": args.Ts, "duration": args.duration, "trials": trials,
                          "machine": platform.processor() or platform.machine(),
                          "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")},
-              "summary": summarise(runs), "runs": runs}
+              "summary": summarise([r for r in runs if not r.get("mirror")]), "runs": runs}
+    if args.mirrored_seeds:
+        result["config"]["mirrored_seeds"] = args.mirrored_seeds
+        result["summary_with_mirrors"] = summarise(runs)
+        result["antithetic"] = antithetic(runs)
     args.out.write_text(json.dumps(result, indent=1))
     print(markdown(result["summary"]))
+    if args.mirrored_seeds:
+        print("with the mirrored realisations:")
+        print(markdown(result["summary_with_mirrors"]))
+        print("bias from the antithetic pairs (mean of (err(e) + err(-e)) / 2, its s.e.):")
+        for d, rows in result["antithetic"].items():
+            print(d, {k: f"{v['bias']:+.4f} +- {v['standard_error']:.4f}"
+                      for k, v in rows.items()})
     for d, r in result["summary"].items():
         print(d, "VAF / bound:", {k: round(v, 3) for k, v in sorted(r["vaf_ratio"].items())},
               "noise ratio:", [round(x, 3) for x in r["noise_ratio"]])
