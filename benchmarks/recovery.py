@@ -16,8 +16,8 @@ Only parameters that some step freed are summarised.
 is linear, so that steering is ``2 delta_clean - delta``; Gaussian noise makes ``e``
 and ``-e`` equally likely). Each pair's mean error cancels the noise's first-order
 term, so the mean over pairs estimates the estimator's bias with far less spread than
-independent realisations do (``antithetic`` in the results, beside a summary over every
-realisation).
+independent realisations do (``antithetic`` in the results, beside the summary of each
+pair, both signs counted, as ``summary_pairs``).
 
     python benchmarks/recovery.py [--drivers 2,4] [--seeds 0,1,2,3,4]
                                   [--mirrored-seeds 0,1,2,3,4]
@@ -243,13 +243,15 @@ def main():
               "summary": summarise([r for r in runs if not r.get("mirror")]), "runs": runs}
     if args.mirrored_seeds:
         result["config"]["mirrored_seeds"] = args.mirrored_seeds
-        result["summary_with_mirrors"] = summarise(runs)
+        paired = {(r["driver"], r["seed"]) for r in runs if r.get("mirror")}
+        result["summary_pairs"] = summarise([r for r in runs
+                                             if (r["driver"], r["seed"]) in paired])
         result["antithetic"] = antithetic(runs)
     args.out.write_text(json.dumps(result, indent=1))
     print(markdown(result["summary"]))
     if args.mirrored_seeds:
-        print("with the mirrored realisations:")
-        print(markdown(result["summary_with_mirrors"]))
+        print("over the mirrored seeds, both signs of their noise:")
+        print(markdown(result["summary_pairs"]))
         print("bias from the antithetic pairs (mean of (err(e) + err(-e)) / 2, its s.e.):")
         for d, rows in result["antithetic"].items():
             print(d, {k: f"{v['bias']:+.4f} +- {v['standard_error']:.4f}"
