@@ -27,7 +27,8 @@ pair, both signs counted, as ``summary_pairs``).
 
 Each realisation's result is kept under ``--work`` (default
 ``benchmarks/results/recovery_runs/``, not committed) with its settings, and reused by
-a rerun with the same settings, so an interrupted benchmark continues. Writes ``benchmarks/results/recovery.json``.
+a rerun with the same settings, so an interrupted benchmark continues. Writes
+``benchmarks/results/recovery.json``.
 """
 
 from __future__ import annotations
@@ -96,7 +97,8 @@ def one_realisation(driver: int, seed: int, separate: bool, options, *, Ts=0.01,
         exp, models, TABLE5, key=jax.random.PRNGKey(seed), options=options,
         separate=separate, log=lambda msg: print(f"  [{driver}/{seed}] {msg}", flush=True))
     vaf = _vaf_table(exp, preds["single"], preds["separate"], models)
-    return {"driver": driver, "seed": seed, "mirror": mirror, "truth": dict(parameter_rows(truth)),
+    return {"driver": driver, "seed": seed, "mirror": mirror,
+            "truth": dict(parameter_rows(truth)),
             "found": dict(parameter_rows(result["params"])),
             "standard_errors": standard_errors(result),
             "noise_ratio": result["noise_ratio"], "vaf": vaf, "vaf_ratio": vaf_ratios(vaf),
