@@ -49,6 +49,15 @@ sys.path.insert(0, str(ROOT))
 DELAYS = ("tau_vi", "tau_ve", "T_t", "T_p")  # errors in seconds; the rest relative
 
 
+def in_seconds(label: str) -> bool:
+    return label.split(" ")[0] in DELAYS
+
+
+def error(label: str, found, true):
+    """Error against the truth: in seconds for a delay or time, else relative."""
+    return found - true if in_seconds(label) else (found - true) / true
+
+
 def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
@@ -120,8 +129,8 @@ def summarise(runs: list[dict]) -> dict:
                 continue
             found = np.array([r["found"][label] for r in rs])
             se = [r["standard_errors"][label] for r in rs]
-            seconds = label.split(" ")[0] in DELAYS
-            err = found - true if seconds else (found - true) / true
+            seconds = in_seconds(label)
+            err = error(label, found, true)
             rows[label] = {
                 "true": true, "found_median": float(np.median(found)),
                 ("median_error_s" if seconds else "median_relative_error"):
@@ -156,14 +165,13 @@ def antithetic(runs: list[dict]) -> dict:
         for label, true in pairs[0][False]["truth"].items():
             if label not in pairs[0][False]["standard_errors"]:
                 continue
-            seconds = label.split(" ")[0] in DELAYS
-            err = np.array([[(p[m]["found"][label] - true) / (1.0 if seconds else true)
-                             for m in (False, True)] for p in pairs])
+            err = np.array([[error(label, p[m]["found"][label], true) for m in (False, True)]
+                            for p in pairs])
             mean = err.mean(axis=1)
             rows[label] = {"bias": float(mean.mean()), "pairs": len(pairs),
                            "standard_error": float(mean.std(ddof=1) / np.sqrt(len(pairs)))
                            if len(pairs) > 1 else None,
-                           "unit": "s" if seconds else "relative"}
+                           "unit": "s" if in_seconds(label) else "relative"}
         out[f"driver{driver}"] = rows
     return out
 
