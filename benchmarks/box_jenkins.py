@@ -11,9 +11,11 @@ A9, A14 also leads of f_t down to -150 samples).
     python benchmarks/box_jenkins.py           # one 3-input fit + the 14-trial set
     python benchmarks/box_jenkins.py --quick   # one 3-input fit + 3 trials
 
-Then the driver-model table (issue 36): on the built-in 14-trial experiment of the
+Then the driver-model tables (issue 36): on the built-in 14-trial experiment of the
 driver model (Table 5, driver noise) for seeds 0, 1, 2, the bound against the
-noise-free true model, both windows, every trial.
+noise-free true model, both windows, every trial; once with one noise realisation (a
+driver's data, `driver_model`) and once with the mean of five (the paper's averaged
+data, `driver_model_averaged`).
 
 Writes benchmarks/results/box_jenkins.json.
 """
@@ -39,6 +41,8 @@ DURATION = 120.0
 U_FAST = 40.0  # m/s, the fast vehicle: scales H_fw (MODEL.md §4)
 # Inputs per trial A1-A14 (Table 2: the number of non-zero forcing amplitudes).
 INPUTS_PER_TRIAL = [1, 1, 1, 1, 2, 3, 3, 1, 1, 1, 1, 2, 3, 3]
+AVERAGED = 5  # drivers in the paper's averaged data
+AVERAGED_NOISE_SEED = 1000
 NOISE_FRACTION = 0.15  # share of the steering variance that is noise (VAF ~ 85%)
 RESULTS = Path(__file__).parent / "results" / "box_jenkins.json"
 
@@ -128,12 +132,16 @@ def time_trial(t, delta, forcing, preview=False):
     return time.perf_counter() - t0, summary
 
 
-def driver_table(seeds) -> list[dict]:
+def driver_table(seeds, averaged: int = 1) -> list[dict]:
     """Issue 36's table: on the built-in 14-trial experiment (Table 5, driver noise) of
     each seed, per trial the VAF of the noise-free true model and of the bound (the
     simulated `fit_trial` model) on both windows, the gap's two parts (the bound's
     deterministic error variance and twice its covariance with the noise, in points of
-    the steering's variance), and the largest root modulus of the bound's F_i, C, D."""
+    the steering's variance), and the largest root modulus of the bound's F_i, C, D.
+
+    ``averaged > 1``: the steering is the mean of that many noise realisations of the
+    same driver and forcing (the paper's averaged data, noise variance / ``averaged``;
+    noise seeds ``AVERAGED_NOISE_SEED + 10 seed + k``, distinct from every seed's own)."""
     from jaxdriver.experiment import TABLE5
     from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
     from jaxdriver.simulate import generate_experiment
@@ -142,10 +150,16 @@ def driver_table(seeds) -> list[dict]:
     for seed in seeds:
         noisy = generate_experiment(TABLE5, seed=seed)
         clean = generate_experiment(TABLE5, seed=seed, noise=False)
+        if averaged > 1:
+            others = [generate_experiment(TABLE5, seed=seed,
+                                          noise_seed=AVERAGED_NOISE_SEED + 10 * seed + k)
+                      for k in range(averaged)]
         for name, trial in noisy.trials.items():
             t = noisy.time(name)
             forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
-            model, summary = fit_trial(t, trial.delta, forcing,
+            delta = (trial.delta if averaged == 1 else
+                     np.mean([e.trials[name].delta for e in others], axis=0))
+            model, summary = fit_trial(t, delta, forcing,
                                        nk_range=trial_delay_ranges(noisy.Ts,
                                                                    trial.spec.uses_preview))
             row = {"seed": seed, "trial": name, "nk": summary["nk"],
@@ -153,7 +167,7 @@ def driver_table(seeds) -> list[dict]:
             sim = model.simulate(np.stack([forcing[k] for k in summary["inputs"]], axis=1))
             for key, window in (("id", ID_WINDOW), ("val", VAL_WINDOW)):
                 mask = window_mask(t, window)
-                y, c = trial.delta[mask], clean.trials[name].delta[mask]
+                y, c = delta[mask], clean.trials[name].delta[mask]
                 row[f"true_vaf_{key}"] = vaf(y, c)
                 # The gap's parts: with sim = c + err and y = c + noise,
                 # VAF(bound) - VAF(true) = (2 cov(err, noise) - var(err)) / var(y).
@@ -164,17 +178,34 @@ def driver_table(seeds) -> list[dict]:
             row["max_root"] = max(float(np.max(np.abs(np.roots(p)))) if len(p) > 1 else 0.0
                                   for p in (*model.F, model.C, model.D))
             rows.append(row)
-            print(f"seed {seed} {name:>4}  true {row['true_vaf_id']:6.2f} / "
+            tag = "avg " if averaged > 1 else ""
+            print(f"{tag}seed {seed} {name:>4}  true {row['true_vaf_id']:6.2f} / "
                   f"{row['true_vaf_val']:6.2f}   bound {row['bound_vaf_id']:6.2f} / "
                   f"{row['bound_vaf_val']:6.2f}   max |root| {row['max_root']:.4f}", flush=True)
     return rows
+
+
+def summarise(table) -> dict:
+    """The bound against the noise-free true model over a table's fits: validation gap
+    (bound minus true model, points) median and worst, how many fits fall more than 5
+    points below on validation and below at all on identification (issue 36's test)."""
+    if not table:
+        return {}
+    gaps = [r["bound_vaf_val"] - r["true_vaf_val"] for r in table]
+    return {"fits": len(table), "val_gap_median": float(np.median(gaps)),
+            "val_gap_worst": float(min(gaps)),
+            "val_more_than_5_below": sum(g < -5 for g in gaps),
+            "id_below": sum(r["bound_vaf_id"] < r["true_vaf_id"] for r in table),
+            "id_gap_worst": float(min(r["bound_vaf_id"] - r["true_vaf_id"] for r in table))}
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 trials instead of 14")
     parser.add_argument("--driver-seeds", default="0,1,2",
-                        help="seeds of the driver-model table (empty: skip it)")
+                        help="seeds of the driver-model tables (empty: skip them)")
+    parser.add_argument("--averaged", type=int, default=AVERAGED,
+                        help="noise realisations in the averaged-data table (< 2: skip it)")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(20200401)
 
@@ -205,17 +236,18 @@ def main(argv=None):
     print(f"{len(rows)} trials: {total_s:.2f} s")
 
     seeds = [int(x) for x in args.driver_seeds.split(",") if x]
-    t_drivers = time.perf_counter()
-    table = driver_table(seeds)
-    drivers_s = time.perf_counter() - t_drivers
-    if table:
-        gaps = [r["bound_vaf_val"] - r["true_vaf_val"] for r in table]
-        below = sum(r["bound_vaf_id"] < r["true_vaf_id"] for r in table)
-        print(f"driver model, {len(seeds)} seed(s): bound minus true model on validation: "
-              f"median {np.median(gaps):.2f}, worst {min(gaps):.2f} points; "
-              f"{sum(g < -5 for g in gaps)} of {len(gaps)} trials more than 5 points below; "
-              f"identification VAF below the true model's on {below}")
-
+    tables = {}
+    kinds = [("driver_model", 1)]
+    if args.averaged > 1:
+        kinds.append(("driver_model_averaged", args.averaged))
+    for key, averaged in kinds:
+        t0 = time.perf_counter()
+        table = driver_table(seeds, averaged)
+        tables[key] = {"seeds": seeds, "averaged": averaged,
+                       "seconds": time.perf_counter() - t0,
+                       "summary": summarise(table), "trials": table}
+        if table:
+            print(f"{key}: {tables[key]['summary']}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     result = {
         "benchmark": "box_jenkins",
@@ -228,8 +260,7 @@ def main(argv=None):
         "single_fit_summary": single,
         "trials_total_s": total_s,
         "trials": rows,
-        "driver_model": {"seeds": seeds, "seconds": drivers_s, "trials": table},
-    }
+    } | tables
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")
 
