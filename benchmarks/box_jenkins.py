@@ -148,26 +148,23 @@ def driver_table(seeds, averaged: int = 1) -> list[dict]:
 
     rows = []
     for seed in seeds:
-        noisy = generate_experiment(TABLE5, seed=seed)
         clean = generate_experiment(TABLE5, seed=seed, noise=False)
-        if averaged > 1:
-            others = [generate_experiment(TABLE5, seed=seed,
-                                          noise_seed=AVERAGED_NOISE_SEED + 10 * seed + k)
-                      for k in range(averaged)]
-        for name, trial in noisy.trials.items():
-            t = noisy.time(name)
+        noise_seeds = ([seed] if averaged == 1 else
+                       [AVERAGED_NOISE_SEED + 10 * seed + k for k in range(averaged)])
+        noisy = [generate_experiment(TABLE5, seed=seed, noise_seed=s) for s in noise_seeds]
+        for name, trial in clean.trials.items():
+            t = clean.time(name)
             forcing = {"f_t": trial.f_t, "f_v": trial.f_v, "f_w": trial.f_w}
-            delta = (trial.delta if averaged == 1 else
-                     np.mean([e.trials[name].delta for e in others], axis=0))
+            delta = np.mean([e.trials[name].delta for e in noisy], axis=0)
             model, summary = fit_trial(t, delta, forcing,
-                                       nk_range=trial_delay_ranges(noisy.Ts,
+                                       nk_range=trial_delay_ranges(clean.Ts,
                                                                    trial.spec.uses_preview))
             row = {"seed": seed, "trial": name, "nk": summary["nk"],
                    "bound_vaf_id": summary["vaf_id"], "bound_vaf_val": summary["vaf_val"]}
             sim = model.simulate(np.stack([forcing[k] for k in summary["inputs"]], axis=1))
             for key, window in (("id", ID_WINDOW), ("val", VAL_WINDOW)):
                 mask = window_mask(t, window)
-                y, c = delta[mask], clean.trials[name].delta[mask]
+                y, c = delta[mask], trial.delta[mask]
                 row[f"true_vaf_{key}"] = vaf(y, c)
                 # The gap's parts: with sim = c + err and y = c + noise,
                 # VAF(bound) - VAF(true) = (2 cov(err, noise) - var(err)) / var(y).

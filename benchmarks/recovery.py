@@ -264,7 +264,7 @@ def main():
         print(markdown(result["summary_pairs"]))
         print("bias from the antithetic pairs (mean of (err(e) + err(-e)) / 2, its s.e.):")
         for d, rows in result["antithetic"].items():
-            print(d, {k: f"{v['bias']:+.4f} +- {v['standard_error']:.4f}"
+            print(d, {k: f"{v['bias']:+.4f} +- {v['standard_error'] or float('nan'):.4f}"
                       for k, v in rows.items()})
     for d, r in result["summary"].items():
         print(d, "VAF / bound:", {k: round(v, 3) for k, v in sorted(r["vaf_ratio"].items())},
