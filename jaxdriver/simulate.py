@@ -163,22 +163,25 @@ def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExper
     """``delta_sim`` of every trial and its Jacobian ``d delta_sim / d theta``.
 
     ``theta`` are the ``parameter_columns(params, free)`` (shared parameters move every
-    vehicle's value). Forward mode: one primal evaluation, the tangents of all columns
-    batched against it, so each switch and while loop of the model runs only the
-    member's own branch. The gradient of a scalar ``c(delta_sim)`` is ``J' dc/d delta``.
+    vehicle's value). Forward mode: one primal evaluation and one tangent per free
+    parameter, batched against it, so each switch and while loop of the model runs
+    only the member's own branch. A tangent moves that parameter of every vehicle
+    together: a trial sees only its own vehicle's, so the tangent is the column of a
+    shared parameter and, on the vehicle's own trials, of a per-vehicle one (zero on
+    the other vehicle's). The gradient of a scalar ``c(delta_sim)`` is ``J' dc/d delta``.
 
     Returns ``(predictions, jacobians)``: ``predictions`` as ``predict_experiment``'s,
     ``jacobians[name]`` shaped ``(N, n_columns)``, zero where the trial's prediction
     failed (``ok`` False). ``active``: as ``predict_experiment``'s.
     """
     columns = parameter_columns(params, free)
+    names = tuple(dict.fromkeys(n for n, _ in columns))  # free's order, each once
 
-    def basis(name, vehicle):  # the tangent of column (name, vehicle)
+    def basis(name):  # the tangent of ``name``, every vehicle's value
         return {u: jax.tree.map(jnp.zeros_like, p)._replace(
-            **{name: jnp.full_like(getattr(p, name), float(vehicle in (None, u)))})
-            for u, p in params.items()}
+            **{name: jnp.ones_like(getattr(p, name))}) for u, p in params.items()}
 
-    tangents = jax.tree.map(lambda *x: jnp.stack(x), *(basis(*c) for c in columns))
+    tangents = jax.tree.map(lambda *x: jnp.stack(x), *(basis(n) for n in names))
 
     def deltas(q):
         preds = predict_experiment(q, prepared, active)
@@ -189,7 +192,13 @@ def prediction_jacobian(params: dict[str, DriverParams], prepared: PreparedExper
         return preds, dy
 
     preds, jac = jax.vmap(push, out_axes=(None, -1))(tangents)
-    return preds, {k: jnp.where(preds[k].ok, J, 0.0) for k, J in jac.items()}
+    take = np.array([names.index(n) for n, _ in columns])
+    out = {}
+    for g in prepared.groups:
+        for trial, own in zip(g.names, g.vehicles):
+            seen = np.array([v in (None, own) for _, v in columns])
+            out[trial] = jnp.where(preds[trial].ok & seen, jac[trial][:, take], 0.0)
+    return preds, out
 
 
 def predict_table(table: dict, experiment: Experiment) -> dict[str, Prediction]:
