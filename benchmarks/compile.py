@@ -1,5 +1,5 @@
 """Compile-time benchmark (issue 33): cold compile seconds of the 14-trial prediction
-(b), its Jacobian (g, forward mode, 11 parameters = 13 columns) and the gradient of a
+(b), its Jacobian (g, forward mode: 11 tangents, 13 columns) and the gradient of a
 scalar loss (d), each in a fresh process with no compilation cache, for each
 estimator strategy (``FAST``, ``LEAN``), with the warm run time of each program.
 14 trials x 120 s at Ts = 0.01 (``forward.py``'s forcing and set-up), Table 5

@@ -13,7 +13,7 @@ with the Table 5 parameters, side by side in one run:
       (``prepare(..., bounds=NARROW)``): the fixed shapes, and so the cost, follow the
       bounds on the delays and the preview time;
   (g) jaxdriver ``prediction_jacobian`` (13 columns: the eleven parameters, q_delta and
-      T_t per vehicle), per member of a population (``jacobian_population``);
+      T_t per vehicle; 11 tangents), per member of a population (``jacobian_population``);
   (c') (c) with the other estimator strategy (``FAST`` against ``LEAN``), the run-time
       side of the compile-time trade.
 
