@@ -22,9 +22,11 @@ The estimator (numpy/scipy, run once per trial):
 2. prediction-error refinement by Levenberg-Marquardt from the best few starts, with
    the analytic sensitivity filters (``d eps/d theta`` obtained by filtering,
    `_Problem.jacobian`), in a difference (delta-operator) basis that keeps the
-   normal equations solvable at high sampling rates. A step that puts a root of an
-   ``F_i`` on or outside the unit circle is rejected; roots of ``C`` and ``D`` are
-   reflected into it (spectrally equivalent), during the search and at the end;
+   normal equations solvable at high sampling rates. Every root of the ``F_i``, ``C``
+   and ``D`` stays below ``MAX_ROOT`` in modulus, a margin inside the unit circle:
+   roots of ``C`` and ``D`` outside the circle are reflected into it (spectrally
+   equivalent), a step that puts a root of an ``F_i`` outside is rejected, and roots
+   between the margin and the circle are pulled radially onto it (a projected step);
 3. optionally a search of the integer delays ``nk_i`` minimising the same loss
    (`_search_delays`).
 
@@ -54,6 +56,7 @@ from jaxdriver.metrics import ID_WINDOW, VAL_WINDOW, vaf, window_mask
 
 __all__ = [
     "FORCING_INPUTS",
+    "MAX_ROOT",
     "BoxJenkinsModel",
     "fit_box_jenkins",
     "fit_box_jenkins_delays",
@@ -74,11 +77,13 @@ _LM_LAMBDA_MAX = 1e8  # a step this short that still does not descend: converged
 # (cost / samples): a cost excess of delta variances leaves the parameters about
 # sqrt(delta) standard errors (jointly) from the optimum, so ~0.03 here.
 _LM_TOL_SIGMA2 = 1e-3
-# Strict stability: a root of modulus >= this is rejected (steps) or reflected (starts).
-_STABILITY_RADIUS = 1.0
-# Starting polynomials are kept a hair inside the unit circle so that the first
-# Levenberg-Marquardt point is admissible even when a root sits on the circle.
-_MAX_START_RADIUS = 1.0 - 1e-6
+# The stability margin: every root of a returned F_i, C, D has a modulus below this. A
+# root at 0.9999 has a time constant of 10^4 samples (100 s at Ts = 0.01, most of a
+# trial): a slower mode cannot be told from an integrator within one record, and would
+# drift off outside it. Roots beyond it are pulled onto _MAX_RADIUS, a hair inside (so
+# that the point is admissible), in the starts and in every step.
+MAX_ROOT = 0.9999
+_MAX_RADIUS = MAX_ROOT - 1e-6
 # Starting values (`_starts`): backfitting rounds of SRIV, then of RIV with a noise model;
 # Levenberg-Marquardt runs from the best few of the RIV iterates.
 _SRIV_ROUNDS = 4
@@ -406,7 +411,8 @@ def _max_root(poly: np.ndarray) -> float:
 
 
 def _is_stable(poly: np.ndarray) -> bool:
-    return _max_root(poly) < _STABILITY_RADIUS
+    """Every root inside the stability margin (``MAX_ROOT``)."""
+    return _max_root(poly) < MAX_ROOT
 
 
 def _reflect(poly: np.ndarray, *, max_radius: float = np.inf) -> np.ndarray:
@@ -524,22 +530,24 @@ class _Problem:
         return all(_is_stable(p) for p in (*F, C, D))
 
     def project(self, theta):
-        """The admissible point equivalent to ``theta``, or None if an ``F_i`` is unstable.
+        """The admissible point nearest ``theta``, or None if an ``F_i`` is unstable.
 
         A root of ``C`` or ``D`` outside the unit circle is reflected to ``1/conj(r)``:
         that changes ``C/D`` by an all-pass factor only, so the noise spectrum keeps its
         shape (MATLAB reflects ``C`` the same way). A root of ``F_i`` outside would change
-        the deterministic response, so such a point is rejected.
+        the deterministic response, so such a point is rejected. A root between the
+        margin (``MAX_ROOT``) and the circle is moved radially onto the margin (a projected
+        step) rather than the step rejected: rejection ended searches against the margin
+        at higher costs (docs/performance.md).
         """
         B, F, C, D = self.unpack(theta)
-        if not all(_is_stable(f) for f in F):
+        if any(_max_root(f) >= 1.0 for f in F):
             return None
-        C2, D2 = _reflect(C), _reflect(D)
-        if not (_is_stable(C2) and _is_stable(D2)):
-            return None  # a root on the circle itself
-        if C2 is C and D2 is D:
+        F2 = [_reflect(f, max_radius=_MAX_RADIUS) for f in F]
+        C2, D2 = (_reflect(p, max_radius=_MAX_RADIUS) for p in (C, D))
+        if all(a is b for a, b in zip((*F2, C2, D2), (*F, C, D))):
             return theta
-        return self.pack(B, F, C2, D2)
+        return self.pack(B, F2, C2, D2)
 
     def residuals(self, theta):
         """``eps = D/C v``, ``v = y - sum_i w_i``, ``w_i = B_i/F_i u_i(. - nk_i)``."""
@@ -611,7 +619,8 @@ def _levenberg_marquardt(problem: _Problem, theta: np.ndarray, max_iter: int = _
     """Minimise ``sum eps^2`` from an admissible ``theta``.
 
     A step that puts a root of an ``F_i`` on or outside the unit circle is rejected (more
-    damping); roots of ``C`` or ``D`` outside are reflected inside (`_Problem.project`).
+    damping); roots of ``C`` or ``D`` outside are reflected inside, and roots beyond the
+    margin pulled onto it (`_Problem.project`).
 
     Steps are computed in the difference basis (`_Problem.jacobian`) with the columns
     normalised; one symmetric eigendecomposition of the Gauss-Newton matrix serves every
@@ -687,7 +696,7 @@ def _riv_step(partial, us, w, F, C, D, nb, nf, start):
     else:
         zeta = np.concatenate([-_lagged(filtered[2], range(1, nf + 1), start), phi[:, nf:]], 1)
     theta = _solve(_cross(zeta, phi), _cross(zeta, yf[start:]))
-    F_new = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_START_RADIUS)
+    F_new = _reflect(np.concatenate([[1.0], theta[:nf]]), max_radius=_MAX_RADIUS)
     return theta[nf:], F_new
 
 
@@ -700,7 +709,7 @@ def _noise_start(v, nc, nd, start):
         return one, one
     v = v[start:]
     if nc == 0:
-        return one, _reflect(_yule_walker(v, nd), max_radius=_MAX_START_RADIUS)
+        return one, _reflect(_yule_walker(v, nd), max_radius=_MAX_RADIUS)
     order = max(_AR_ORDER_FLOOR, _AR_ORDER_FACTOR * (nc + nd))
     order = max(min(order, v.shape[0] // _AR_MAX_FRAC), nc + nd)
     e_hat = lfilter(_yule_walker(v, order), [1.0], v)  # innovations of the long AR
@@ -710,7 +719,7 @@ def _noise_start(v, nc, nd, start):
     theta = _ls(np.concatenate(regs, axis=1), v[order:] - e_hat[order:])
     D = np.r_[1.0, theta[:nd]]
     C = np.r_[1.0, theta[nd:]]
-    return _reflect(C, max_radius=_MAX_START_RADIUS), _reflect(D, max_radius=_MAX_START_RADIUS)
+    return _reflect(C, max_radius=_MAX_RADIUS), _reflect(D, max_radius=_MAX_RADIUS)
 
 
 def _starts(problem: _Problem) -> list[np.ndarray]:
@@ -784,7 +793,8 @@ def _fit_fixed(
 
 
 def _finish(fit: _Fit) -> BoxJenkinsModel:
-    """The model of a fit, ``C`` (and ``D``) reflected into the unit circle.
+    """The model of a fit, ``C`` (and ``D``) reflected into the unit circle, every root
+    inside the margin.
 
     The search already keeps every root inside (`_Problem.project`), so this only
     guards the result; should it change anything, the loss is recomputed.

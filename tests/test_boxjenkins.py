@@ -21,6 +21,7 @@ from scipy.signal import lfilter
 
 import jaxdriver  # noqa: F401  (float64)
 from jaxdriver.boxjenkins import (
+    MAX_ROOT,
     BoxJenkinsModel,
     fit_box_jenkins,
     fit_box_jenkins_delays,
@@ -130,7 +131,7 @@ def test_noise_variance_and_loss_are_consistent(monte_carlo):
 def test_returned_polynomials_are_stable(monte_carlo):
     for m in monte_carlo:
         for poly in (*m.F, m.C, m.D):
-            assert max_root(poly) < 1.0
+            assert max_root(poly) < MAX_ROOT
 
 
 def test_roots_near_the_unit_circle_stay_inside():
@@ -146,7 +147,23 @@ def test_roots_near_the_unit_circle_stay_inside():
         )
         m = fit_box_jenkins(y, u, nb=2, nf=1, nc=1, nd=1, nk=1)
         for poly in (*m.F, m.C, m.D):
-            assert max_root(poly) < 1.0
+            assert max_root(poly) < MAX_ROOT
+
+
+def test_roots_between_the_margin_and_the_circle_are_kept_inside_the_margin():
+    """A pole and a noise zero at 0.99995, stable but slower than the margin allows
+    (a 200 s time constant at Ts = 0.01): the fit keeps both below ``MAX_ROOT``, as
+    close to it as the data ask. (The documented margin, not ``MAX_ROOT``, is the bound:
+    the test must fail if the margin is lost.)"""
+    rng = np.random.default_rng(5)
+    n = 4000
+    u = rng.standard_normal((n, 1))
+    e = 0.05 * rng.standard_normal(n)
+    y = simulate_bj([np.array([0.01])], [np.array([1.0, -0.99995])], [1], [1.0, -0.99995],
+                    [1.0], u, e)
+    m = fit_box_jenkins(y, u, nb=1, nf=1, nc=1, nd=1, nk=1)
+    assert 0.999 < max_root(m.F[0]) < 0.9999
+    assert max_root(m.C) < 0.9999 and max_root(m.D) < 0.9999
 
 
 def test_stable_f_even_when_the_data_come_from_an_unstable_system():
@@ -157,8 +174,8 @@ def test_stable_f_even_when_the_data_come_from_an_unstable_system():
     # F = 1 - 1.01 q^-1: the data grow by 1% per sample; no stable model is exact.
     y = simulate_bj([np.array([1.0])], [np.array([1.0, -1.01])], [1], [1.0], [1.0], u, e)
     m = fit_box_jenkins(y, u, nb=1, nf=1, nc=1, nd=1, nk=1)
-    assert max_root(m.F[0]) < 1.0
-    assert max_root(m.C) < 1.0
+    assert max_root(m.F[0]) < MAX_ROOT
+    assert max_root(m.C) < MAX_ROOT
 
 
 def test_non_minimum_phase_noise_model_is_reflected_into_the_unit_circle():
@@ -172,7 +189,7 @@ def test_non_minimum_phase_noise_model_is_reflected_into_the_unit_circle():
         [np.array([1.0, 0.5])], [np.array([1.0, -0.5])], [1], [1.0, 2.0], [1.0, -0.6], u, e
     )
     m = fit_box_jenkins(y, u, nb=2, nf=1, nc=1, nd=1, nk=1)
-    assert max_root(m.C) < 1.0
+    assert max_root(m.C) < MAX_ROOT
     np.testing.assert_allclose(m.C, [1.0, 0.5], atol=0.03)
     np.testing.assert_allclose(m.D, [1.0, -0.6], atol=0.03)
     # variance estimated from 6000 samples: +-1.8% (one sigma)
@@ -409,7 +426,7 @@ def test_fit_trial_summary_and_vaf(trial_fit):
         # within 2 points of the true deterministic part's VAF (noise is 14% of variance)
         assert summary[key] > vaf(delta[mask], det[mask]) - 2.0
     for poly in (*model.F, model.C):
-        assert max_root(poly) < 1.0
+        assert max_root(poly) < MAX_ROOT
 
 
 def test_fit_trial_uses_nothing_after_the_identification_window(trial_fit):
@@ -583,4 +600,4 @@ def test_fit_on_a_synthetic_driver_trial_reaches_the_noise_floor(driver_trial):
     best = vaf(trial.delta[ident], clean.trials["A13"].delta[ident])
     assert summary["vaf_id"] > best - 3.0, (summary["vaf_id"], best)
     for poly in [*model.F, model.C]:
-        assert max_root(poly) < 1.0
+        assert max_root(poly) < MAX_ROOT
