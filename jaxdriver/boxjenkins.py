@@ -547,6 +547,8 @@ class _Problem:
         C2, D2 = (_reflect(p, max_radius=_MAX_RADIUS) for p in (C, D))
         if all(a is b for a, b in zip((*F2, C2, D2), (*F, C, D))):
             return theta
+        if not all(_is_stable(p) for p in (*F2, C2, D2)):
+            return None  # a clustered root, recomputed, beyond the margin again
         return self.pack(B, F2, C2, D2)
 
     def residuals(self, theta):
