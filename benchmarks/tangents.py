@@ -49,16 +49,14 @@ OUT = Path(__file__).resolve().parent / "results" / "tangents.json"
 
 
 def best(fn, *args, repeat):
-    """``(first call seconds, best of repeat seconds)``."""
-    t0 = time.perf_counter()
+    """Best of ``repeat`` runs of ``fn(*args)``, in seconds, after a first (compiling) call."""
     jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
     runs = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         runs.append(time.perf_counter() - t0)
-    return first, min(runs)
+    return min(runs)
 
 
 def tangents_of(names, f):
@@ -82,11 +80,11 @@ def by_parameter_set(trial, repeat):
     def delta(q, cond, sig):
         return predict(q, cond, sig, g.kind, prepared.Ts).delta
 
-    out = {"prediction_s": best(jax.jit(delta), p, cond, sig, repeat=repeat)[1]}
+    out = {"prediction_s": best(jax.jit(delta), p, cond, sig, repeat=repeat)}
     out["all_11_batched_s"] = best(tangents_of(PARAM_NAMES, delta), p, cond, sig,
-                                   repeat=repeat)[1]
+                                   repeat=repeat)
     for label, names in SETS.items():
-        out[label + "_s"] = best(tangents_of(names, delta), p, cond, sig, repeat=repeat)[1]
+        out[label + "_s"] = best(tangents_of(names, delta), p, cond, sig, repeat=repeat)
         print(f"{trial} {label}: {out[label + '_s'] * 1e3:.1f} ms", flush=True)
     out["sets_summed_s"] = sum(out[k + "_s"] for k in SETS)
     return out
@@ -120,9 +118,9 @@ def member_split(strategy, repeat):
 
     ests = estimators(params, prepared)
     return {"strategy": strategy,
-            "estimators_s": best(estimators, params, prepared, repeat=repeat)[1],
-            "closed_loops_s": best(loops, params, prepared, ests, repeat=repeat)[1],
-            "whole_s": best(predict_experiment, params, prepared, repeat=repeat)[1]}
+            "estimators_s": best(estimators, params, prepared, repeat=repeat),
+            "closed_loops_s": best(loops, params, prepared, ests, repeat=repeat),
+            "whole_s": best(predict_experiment, params, prepared, repeat=repeat)}
 
 
 def main():
